@@ -1,0 +1,79 @@
+"""The `arms` command: one subcommand per capability (see `arms --help`).
+
+Every subcommand accepts `--preset NAME`, `--config FILE` and dotted config
+overrides (`--train.lr 3e-4`), resolved by `arms_jax.config.resolve`.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+from typing import Optional, Sequence
+
+from arms_jax.plumbing.errors import ArmsError, ConfigError, did_you_mean
+
+_EPILOG = """config:
+  every command takes --preset {tiny,small,base,pi05}, --config FILE (YAML/JSON)
+  and overrides of any field as --section.field VALUE, e.g. --train.lr 3e-4
+  (sections: model, sim, stream, data, train, eval, policy)
+"""
+
+
+def _commands() -> dict[str, object]:
+    import arms_jax.commands as pkg
+    out = {}
+    for m in sorted(pkgutil.iter_modules(pkg.__path__), key=lambda m: m.name):
+        if m.name.startswith("_"):
+            continue
+        mod = importlib.import_module(f"arms_jax.commands.{m.name}")
+        out[getattr(mod, "NAME", m.name.replace("_", "-"))] = mod
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The top-level parser with every discovered subcommand."""
+    parser = argparse.ArgumentParser(
+        prog="arms", formatter_class=argparse.RawDescriptionHelpFormatter, epilog=_EPILOG,
+        description="ARMS-JAX: always-on dual-arm policies that watch, recall and act, in JAX/MJX.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, mod in _commands().items():
+        p = sub.add_parser(name, help=mod.HELP, description=mod.HELP, epilog=_EPILOG,
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+        p.add_argument("--preset", default=None, help="named preset for every config section (default: tiny)")
+        p.add_argument("--config", default=None, metavar="FILE", help="YAML/JSON run config (or a run dir)")
+        mod.add_arguments(p)
+        p.set_defaults(_run=mod.run, _parser=p)
+    return parser
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Entry point of the `arms` console script; returns the exit code."""
+    parser = build_parser()
+    args, rest = parser.parse_known_args(argv)
+    if not getattr(args, "command", None):
+        parser.print_help()
+        return 2
+    sub: argparse.ArgumentParser = args._parser
+    from arms_jax import config
+    try:
+        overrides = config.parse_override_args(list(rest))
+        args.cfg = config.resolve(args.preset, args.config, overrides)
+    except ConfigError as e:
+        msg = str(e)
+        first = rest[0] if rest else ""
+        if first.startswith("-") and "." not in first:
+            msg += did_you_mean(first.split("=")[0], sub._option_string_actions)
+        sub.error(msg)  # exits 2 with the subcommand's usage
+    try:
+        return int(args._run(args) or 0)
+    except ArmsError as e:
+        print(f"arms {args.command}: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"arms {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

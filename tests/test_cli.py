@@ -1,0 +1,54 @@
+"""The `arms` command line: help, info, exit codes and messages for bad flags."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from arms_jax import cli
+
+
+def test_help_lists_commands(capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert "info" in out and "--section.field" in out
+
+
+def test_no_command_prints_help_and_fails(capsys):
+    assert cli.main([]) == 2
+    assert "COMMAND" in capsys.readouterr().out
+
+
+def test_info_json(capsys):
+    assert cli.main(["info", "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert set(info["versions"]) >= {"jax", "mujoco", "mujoco-mjx", "brax"}
+    assert info["mjx_impls"]["jax"] == "yes" and "warp" in info["mjx_impls"]
+    assert info["presets"] == ["tiny", "small", "base", "pi05"]
+    assert info["devices"] and info["devices"][0].startswith("cpu")
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["info", "--modle", "tiny"], "did you mean '--model'"),
+    (["info", "--train.lrr", "1"], "did you mean 'lr'"),
+    (["info", "--train.lr", "x"], "train.lr: expected a float"),
+    (["info", "--preset", "huge"], "preset: expected one of tiny, small, base, pi05"),
+    (["nosuchcommand"], "invalid choice"),
+])
+def test_bad_flags_exit_2_with_message(capsys, argv, needle):
+    with pytest.raises(SystemExit) as e:
+        cli.main(argv)
+    assert e.value.code == 2
+    assert needle in capsys.readouterr().err
+
+
+def test_console_script_and_module_entry_agree():
+    out = subprocess.run([sys.executable, "-m", "arms_jax", "info", "--json"],
+                         capture_output=True, text=True, check=True).stdout
+    assert json.loads(out)["presets"] == ["tiny", "small", "base", "pi05"]
+    bad = subprocess.run([sys.executable, "-m", "arms_jax", "info", "--bogus"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "unrecognized argument '--bogus'" in bad.stderr
