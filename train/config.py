@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 
+from arms_jax.plumbing.errors import ConfigError
 from arms_jax.plumbing.sections import one_of, ranged
 
 
@@ -15,27 +16,79 @@ class DataConfig:
     streams: int = ranged(16, lo=1)
     val_fraction: float = ranged(0.1, lo=0.0, hi=1.0, hi_open=True)
     jpeg_quality: int = ranged(90, lo=1, hi=100)
+    split_seed: int = 0                                  # seeds the 90/10 stream split
+    # Loader (train/data.py). `horizon` must equal the model's action-chunk length.
+    horizon: int = ranged(50, lo=1)                      # action chunk H ticks (padded + masked at stream end)
+    frames: int = ranged(1, lo=1)                        # current frame + frames-1 past frames
+    frame_stride: int = ranged(5, lo=1)                  # ticks between those frames
+    max_instructions: int = ranged(4, lo=1)              # I: latest foreground + newest guards/recalls
+    instr_len: int = ranged(48, lo=1)                    # L tokens per instruction
+    history: int = ranged(16, lo=0)                      # K most recent completed self-actions
+    shuffle_buffer: int = ranged(4096, lo=1)             # samples held for shuffling
+    resident_streams: int = ranged(8, lo=1)              # streams interleaved at once
+    workers: int = ranged(2, lo=0)                       # JPEG-decode workers (0: in the caller)
+    worker_kind: str = one_of("thread", ("thread", "process"))
+    prefetch: int = ranged(4, lo=1)                      # batches decoded ahead
+    strict: bool = False                                 # a bad shard fails the run instead of being skipped
+    # Normalisation statistics (train/normalize.py): rows kept for exact quantiles.
+    norm_reservoir: int = ranged(100_000, lo=1)
 
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    """Optimisation and the run loop."""
+    """Optimisation and the run loop.
+
+    `steps` counts optimizer updates; with `grad_accum` = k each update consumes
+    k micro-batches of `batch_size // k` samples, so `batch_size` is always the
+    effective batch.
+    """
     steps: int = ranged(1000, lo=0)
     batch_size: int = ranged(32, lo=1)
     lr: float = ranged(2.5e-5, lo=0.0, lo_open=True)
     seed: int = 0
     schedule: str = one_of("warmup_cosine", ("warmup_cosine", "linear", "constant"))
+    warmup_steps: int = ranged(1000, lo=0)
+    # Learning rate at the end of the decay, as a fraction of `lr` (cosine/linear).
+    final_lr_frac: float = ranged(0.1, lo=0.0, hi=1.0)
+    # AdamW.
+    b1: float = ranged(0.9, lo=0.0, hi=1.0, hi_open=True)
+    b2: float = ranged(0.95, lo=0.0, hi=1.0, hi_open=True)
+    eps: float = ranged(1e-8, lo=0.0, lo_open=True)
+    weight_decay: float = ranged(1e-4, lo=0.0)
+    # Global-norm gradient clipping; 0 disables it.
+    clip_norm: float = ranged(1.0, lo=0.0)
+    # Parameter EMA decay; 0 disables it (no EMA copy is kept).
+    ema_decay: float = ranged(0.0, lo=0.0, hi=1.0, hi_open=True)
+    grad_accum: int = ranged(1, lo=1)
+    # Parameter-path globs (fnmatch, '/'-joined key paths) left untouched by the optimizer.
+    frozen: tuple[str, ...] = ()
+    checkpoint_every: int = ranged(1000, lo=1)
+    keep_checkpoints: int = ranged(3, lo=1)
+
+    def validate(self) -> None:
+        if self.batch_size % self.grad_accum:
+            raise ConfigError(f"train.grad_accum: expected a divisor of train.batch_size "
+                              f"({self.batch_size}), got {self.grad_accum}")
+        for pattern in self.frozen:
+            if not pattern or pattern != pattern.strip("/"):
+                raise ConfigError(f"train.frozen: expected path globs like 'backbone/*' "
+                                  f"(no leading/trailing '/'), got {pattern!r}")
 
 
 PRESETS: dict[str, TrainConfig] = {
-    "tiny": TrainConfig(steps=200, batch_size=8, lr=1e-3),
-    "small": TrainConfig(steps=5000, batch_size=64, lr=3e-4),
-    "base": TrainConfig(steps=20000, batch_size=128, lr=1e-4),
-    "pi05": TrainConfig(steps=30000, batch_size=32, lr=2.5e-5),
+    "tiny": TrainConfig(steps=200, batch_size=8, lr=1e-3, warmup_steps=10,
+                        checkpoint_every=100, weight_decay=1e-4),
+    "small": TrainConfig(steps=5000, batch_size=64, lr=3e-4, warmup_steps=200,
+                         checkpoint_every=1000, ema_decay=0.999),
+    "base": TrainConfig(steps=20000, batch_size=128, lr=1e-4, warmup_steps=1000,
+                        checkpoint_every=2000, ema_decay=0.999),
+    # openpi's pi0.5 recipe: AdamW b2 0.95, clip 1.0, 1k warmup, cosine to lr/10, EMA 0.99.
+    "pi05": TrainConfig(steps=30000, batch_size=32, lr=2.5e-5, warmup_steps=1000,
+                        weight_decay=1e-10, ema_decay=0.99, checkpoint_every=5000),
 }
 
 DATA_PRESETS: dict[str, DataConfig] = {
-    "tiny": DataConfig(streams=8),
+    "tiny": DataConfig(streams=8, horizon=10, shuffle_buffer=256, resident_streams=4, workers=1),
     "small": DataConfig(streams=200),
     "base": DataConfig(streams=1000),
     "pi05": DataConfig(streams=1000),

@@ -1,0 +1,371 @@
+"""Training-window loader over an ARMS dataset folder (see train/dataset.py).
+
+One sample is a stream and a tick t. It holds the head-camera frame(s) at t (and
+`frames-1` earlier ones, `frame_stride` apart), proprio at t, the instructions
+active at t as tokens, the action chunk a[t : t+H] (padded with the last action and
+masked past the stream end), every label at t, and the K most recent completed
+self-actions up to t (for memory supervision).
+
+Order: streams are visited in a seeded random order per epoch, `resident_streams`
+at a time, their ticks interleaved at random into a shuffle buffer of
+`shuffle_buffer` samples; the same seed gives the same batches whatever the worker
+count or kind. JPEG decoding runs in background workers (threads: OpenCV releases
+the GIL; or processes), `prefetch` batches ahead; shard files are read ahead on a
+separate thread.
+
+A shard that fails its checksum or cannot be read is skipped with a warning and
+counted (`Loader.skipped`), or raises DataError with `strict`.
+"""
+from __future__ import annotations
+
+import collections
+import concurrent.futures as cf
+import dataclasses
+import multiprocessing
+import warnings
+from pathlib import Path
+from typing import Any, Callable, Iterator, Optional
+
+import numpy as np
+
+from arms_jax.plumbing.errors import DataError
+from train import dataset as ds
+from train import mcap_io
+from train.config import DataConfig
+
+KIND_IDS = {k: i for i, k in enumerate(mcap_io.INSTRUCTION_KINDS)}  # foreground 0, guard 1, recall 2
+
+
+# ---------------------------------------------------------------- text encoding
+
+def _byte_encode(text: str, max_len: int) -> tuple[np.ndarray, np.ndarray]:
+    """UTF-8 bytes shifted by one (0 is padding), truncated to max_len."""
+    b = np.frombuffer(text.encode("utf-8"), np.uint8)[:max_len].astype(np.int32) + 1
+    ids = np.zeros(max_len, np.int32)
+    ids[:len(b)] = b
+    return ids, np.arange(max_len) < len(b)
+
+
+def text_encoder() -> Callable[[str, int], tuple[np.ndarray, np.ndarray]]:
+    """The instruction encoder `encode(text, max_len) -> (ids i32[L], mask bool[L])`: the
+    project tokenizer (models.tokenizer.encode) when present, else a byte encoding."""
+    try:
+        from models.tokenizer import encode
+    except ImportError:
+        return _byte_encode
+
+    def project_encode(text: str, max_len: int) -> tuple[np.ndarray, np.ndarray]:
+        ids, mask = encode(text, max_len)
+        return np.asarray(ids, np.int32), np.asarray(mask, bool)
+    return project_encode
+
+
+# ---------------------------------------------------------------- one stream, ready to sample
+
+@dataclasses.dataclass
+class _Stream:
+    """A shard turned into arrays that make sampling a tick cheap."""
+    index: int                    # position in the split's sorted stream list
+    ticks: int
+    jpeg: list[bytes]
+    proprio: np.ndarray           # f32[T, 14]
+    action: np.ndarray            # f32[T, 14]
+    labels: dict[str, np.ndarray]
+    instr_tick: np.ndarray        # i32[N] sorted
+    instr_kind: np.ndarray        # i32[N]
+    instr_guard: np.ndarray       # i32[N] (-1 if none)
+    instr_ids: np.ndarray         # i32[N, L]
+    instr_mask: np.ndarray        # bool[N, L]
+    ev: np.ndarray                # i32[E, 5] (verb, arm, obj_id, obj_class, tick), sorted by tick
+
+
+def _prepare(path: Path, entry: dict, index: int, cfg: DataConfig, vocab: dict[str, dict[str, int]],
+             encode: Callable) -> _Stream:
+    digest = mcap_io.file_sha256(path) if path.exists() else None
+    if digest is None:
+        raise DataError(f"{path}: file listed in the index is missing")
+    if digest != entry["sha256"]:
+        raise DataError(f"{path}: sha256 does not match the index (file changed or corrupt)")
+    sh = mcap_io.read_shard(path)
+    if sh.ticks != entry["ticks"]:
+        raise DataError(f"{path}: {sh.ticks} ticks, index says {entry['ticks']}")
+    instr = sorted(sh.instructions, key=lambda d: d["tick"])
+    L = cfg.instr_len
+    enc = [encode(str(d["text"]), L) for d in instr]
+    events = sorted(sh.events, key=lambda d: d["tick"])
+    ev = np.array([[vocab["verb"].get(str(e["verb"]), -1), int(e["arm"]), int(e["obj_id"]),
+                    vocab["obj_class"].get(str(e["obj_class"]), -1), int(e["tick"])] for e in events],
+                  np.int32).reshape(-1, 5)
+    return _Stream(
+        index=index, ticks=sh.ticks, jpeg=sh.jpeg, proprio=sh.proprio, action=sh.action, labels=sh.labels,
+        instr_tick=np.array([d["tick"] for d in instr], np.int32),
+        instr_kind=np.array([KIND_IDS[d["kind"]] for d in instr], np.int32),
+        instr_guard=np.array([int(d.get("guard_id", -1)) for d in instr], np.int32),
+        instr_ids=np.stack([e[0] for e in enc]) if enc else np.zeros((0, L), np.int32),
+        instr_mask=np.stack([e[1] for e in enc]) if enc else np.zeros((0, L), bool),
+        ev=ev)
+
+
+def decode_frames(jpegs: list[bytes]) -> np.ndarray:
+    """u8[N, H, W, 3] from N JPEG frames (the work the background workers do)."""
+    return np.stack([mcap_io.decode_jpeg(b) for b in jpegs])
+
+
+# ---------------------------------------------------------------- the loader
+
+class Loader:
+    """Iterator of fixed-shape numpy batches (dicts) from one split of a dataset.
+
+    Batch fields (B = batch_size, F = cfg.frames, I = cfg.max_instructions,
+    L = cfg.instr_len, H = cfg.horizon, K = cfg.history):
+      rgb u8[B,F,H_img,W_img,3], frame_mask bool[B,F] (False: before tick 0, tick 0 repeated),
+      proprio f32[B,14],
+      instr_ids i32[B,I,L], instr_mask bool[B,I,L], instr_valid bool[B,I],
+      instr_kind i32[B,I] (0 foreground, 1 guard, 2 recall, -1 empty),
+      instr_guard i32[B,I] (guard_id or -1), instr_age i32[B,I] (ticks since issued),
+      action f32[B,H,14], action_mask bool[B,H],
+      labels: {name: [B, *label_shape]} at tick t,
+      hist_verb, hist_arm, hist_obj_id, hist_obj_class, hist_tick i32[B,K], hist_valid bool[B,K]
+        (newest last; verb / class ids index `vocab`),
+      tick i32[B], stream i32[B] (index into `stream_ids`), valid bool[B] (False: padding
+        of a final partial batch when `epochs` is finite).
+    Slot 0 of the instructions holds the latest foreground instruction issued at or
+    before t; slots 1.. the newest guard / recall instructions in issue order.
+    """
+
+    def __init__(self, dataset_dir: str | Path, cfg: DataConfig, *, batch_size: int, split: Optional[str] = "train",
+                 seed: int = 0, epochs: Optional[int] = None, shuffle: bool = True,
+                 strict: Optional[bool] = None):
+        self.dir = Path(dataset_dir)
+        self.cfg, self.batch_size, self.seed = cfg, int(batch_size), int(seed)
+        self.epochs, self.shuffle = epochs, shuffle
+        self.strict = cfg.strict if strict is None else strict
+        if self.batch_size < 1:
+            raise DataError(f"batch_size: expected an int >= 1, got {batch_size!r}")
+        self.index = ds.load_index(self.dir)
+        self.entries = ds.select(self.index, split)
+        if not self.entries:
+            raise DataError(f"{self.dir / ds.INDEX_NAME}: no streams in split {split!r}")
+        self.stream_ids = [e["id"] for e in self.entries]
+        ref = self.entries[0]
+        self.image_shape = (int(ref["height"]), int(ref["width"]), 3)
+        self.label_specs = {n: (tuple(s["shape"]), s["dtype"]) for n, s in sorted(ref["labels"].items())}
+        verbs, classes = set(), set()
+        for e in self.index["streams"]:  # vocabularies over all splits, so train and val agree
+            verbs |= set(e["summary"].get("event_verbs", {}))
+            classes |= set(e["summary"].get("event_classes", {}))
+        self.vocab = {"verb": {v: i for i, v in enumerate(sorted(verbs))},
+                      "obj_class": {c: i for i, c in enumerate(sorted(classes))}}
+        self.encode = text_encoder()
+        self.skipped = 0
+        self.bad_shards: dict[str, str] = {}
+        self.epoch = 0
+        self._rng = np.random.default_rng(self.seed)
+        self._decoder = self._make_decoder()
+        self._reader = cf.ThreadPoolExecutor(1, thread_name_prefix="arms-shard-read")
+        self._batches = self._batch_iter()
+
+    # -- shapes
+
+    def spec(self) -> dict[str, Any]:
+        """name -> (shape, dtype) of every batch field (labels nested), for building abstract inputs."""
+        B, c = self.batch_size, self.cfg
+        I, L, K, H = c.max_instructions, c.instr_len, c.history, c.horizon
+        i32, b = np.dtype(np.int32), np.dtype(bool)
+        out: dict[str, Any] = {
+            "rgb": ((B, c.frames, *self.image_shape), np.dtype(np.uint8)), "frame_mask": ((B, c.frames), b),
+            "proprio": ((B, mcap_io.NUM_JOINTS), np.dtype(np.float32)),
+            "instr_ids": ((B, I, L), i32), "instr_mask": ((B, I, L), b), "instr_valid": ((B, I), b),
+            "instr_kind": ((B, I), i32), "instr_guard": ((B, I), i32), "instr_age": ((B, I), i32),
+            "action": ((B, H, mcap_io.NUM_JOINTS), np.dtype(np.float32)), "action_mask": ((B, H), b),
+            "labels": {n: ((B, *shape), np.dtype(dt)) for n, (shape, dt) in self.label_specs.items()},
+            "tick": ((B,), i32), "stream": ((B,), i32), "valid": ((B,), b)}
+        for f in ("verb", "arm", "obj_id", "obj_class", "tick"):
+            out[f"hist_{f}"] = ((B, K), i32)
+        out["hist_valid"] = ((B, K), b)
+        return out
+
+    # -- workers
+
+    def _make_decoder(self):
+        c = self.cfg
+        if c.workers == 0:
+            return None
+        if c.worker_kind == "process":
+            # spawn, not fork: the parent may hold JAX's threads, which fork does not copy safely.
+            return cf.ProcessPoolExecutor(c.workers, mp_context=multiprocessing.get_context("spawn"))
+        return cf.ThreadPoolExecutor(c.workers, thread_name_prefix="arms-jpeg")
+
+    def close(self) -> None:
+        """Stop the workers (pending work is cancelled)."""
+        for ex in (self._decoder, self._reader):
+            if ex is not None:
+                ex.shutdown(wait=False, cancel_futures=True)
+
+    def __enter__(self) -> "Loader":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        return self
+
+    def __next__(self) -> dict[str, Any]:
+        return next(self._batches)
+
+    # -- sampling order
+
+    def _load(self, i: int) -> tuple[int, "_Stream | DataError"]:
+        e = self.entries[i]
+        path = self.dir / e["file"]
+        try:
+            s = _prepare(path, e, i, self.cfg, self.vocab, self.encode)
+            if s.jpeg and mcap_io.decode_jpeg(s.jpeg[0]).shape != self.image_shape:
+                raise DataError(f"{path}: frames are not {self.image_shape} like the rest of the split")
+            for n, (shape, dt) in self.label_specs.items():
+                got = s.labels.get(n)
+                if got is None or got.shape[1:] != shape or got.dtype.name != dt:
+                    raise DataError(f"{path}: label {n!r} is not {dt}{list(shape)} like the rest of the split")
+            return i, s
+        except DataError as err:
+            return i, err  # reported by the sampler, in order
+
+    def _streams_of_epoch(self) -> Iterator[_Stream]:
+        """Good streams of one epoch in (seeded) order; shards are read one ahead."""
+        good = [i for i in range(len(self.entries)) if self.entries[i]["id"] not in self.bad_shards]
+        if not good:
+            raise DataError(f"{self.dir}: no readable streams left ({self.skipped} bad shards skipped)")
+        order = [good[j] for j in self._rng.permutation(len(good))] if self.shuffle else good
+        pending = collections.deque()
+        ahead = max(1, min(2, self.cfg.resident_streams))
+        for i in order:
+            pending.append(self._reader.submit(self._load, i))
+            if len(pending) > ahead:
+                yield from self._take(pending.popleft())
+        while pending:
+            yield from self._take(pending.popleft())
+
+    def _take(self, fut: cf.Future) -> Iterator[_Stream]:
+        i, s = fut.result()
+        if isinstance(s, DataError):
+            if self.strict:
+                raise s
+            self.bad_shards[self.entries[i]["id"]] = str(s)
+            self.skipped += 1
+            warnings.warn(f"skipping bad shard ({self.skipped} so far): {s}", RuntimeWarning, stacklevel=3)
+            return
+        yield s
+
+    def _samples(self) -> Iterator[tuple[_Stream, int]]:
+        """(stream, tick) pairs: interleaved across resident streams, through the shuffle buffer."""
+        while self.epochs is None or self.epoch < self.epochs:
+            streams = self._streams_of_epoch()
+            active: list[list] = []
+            buf: list[tuple[_Stream, int]] = []
+            size = self.cfg.shuffle_buffer if self.shuffle else 0
+            while True:
+                while len(active) < self.cfg.resident_streams:
+                    s = next(streams, None)
+                    if s is None:
+                        break
+                    ticks = self._rng.permutation(s.ticks) if self.shuffle else np.arange(s.ticks)
+                    active.append([s, ticks, 0])
+                if not active:
+                    break
+                k = int(self._rng.integers(len(active))) if self.shuffle else 0
+                s, ticks, pos = active[k]
+                item = (s, int(ticks[pos]))
+                active[k][2] += 1
+                if active[k][2] == s.ticks:
+                    active.pop(k)
+                if len(buf) < size:
+                    buf.append(item)
+                    continue
+                if size:
+                    j = int(self._rng.integers(size))
+                    item, buf[j] = buf[j], item
+                yield item
+            for j in (self._rng.permutation(len(buf)) if buf else ()):
+                yield buf[j]
+            self.epoch += 1
+
+    # -- batch assembly
+
+    def _batch_iter(self) -> Iterator[dict[str, Any]]:
+        samples = self._samples()
+        inflight: collections.deque = collections.deque()
+        exhausted = False
+        while True:
+            while not exhausted and len(inflight) < self.cfg.prefetch:
+                items = []
+                for _ in range(self.batch_size):
+                    it = next(samples, None)
+                    if it is None:
+                        exhausted = True
+                        break
+                    items.append(it)
+                if not items:
+                    break
+                batch, jpegs = self._assemble(items)
+                fut = self._decoder.submit(decode_frames, jpegs) if self._decoder else None
+                inflight.append((batch, jpegs, fut))
+            if not inflight:
+                return
+            batch, jpegs, fut = inflight.popleft()
+            frames = fut.result() if fut is not None else decode_frames(jpegs)
+            if frames.shape[1:] != self.image_shape:
+                raise DataError(f"{self.dir}: decoded frames have shape {frames.shape[1:]}, "
+                                f"expected {self.image_shape}")
+            batch["rgb"] = frames.reshape(self.batch_size, self.cfg.frames, *self.image_shape)
+            yield batch
+
+    def _assemble(self, items: list[tuple[_Stream, int]]) -> tuple[dict[str, Any], list[bytes]]:
+        """Every field but the decoded frames, plus the B*F JPEGs to decode (padding repeats item 0)."""
+        c, B = self.cfg, self.batch_size
+        spec = self.spec()
+        out = {k: np.zeros(*v) for k, v in spec.items() if k not in ("labels", "rgb")}
+        out["labels"] = {n: np.zeros(*v) for n, v in spec["labels"].items()}
+        for k in ("instr_kind", "instr_guard", "hist_verb", "hist_arm", "hist_obj_id", "hist_obj_class",
+                  "hist_tick"):
+            out[k][:] = -1
+        jpegs: list[bytes] = []
+        H, I, K = c.horizon, c.max_instructions, c.history
+        offsets = (np.arange(c.frames) - (c.frames - 1)) * c.frame_stride
+        for b in range(B):
+            s, t = items[b] if b < len(items) else items[0]
+            out["valid"][b] = b < len(items)
+            out["tick"][b], out["stream"][b] = t, s.index
+            ft = t + offsets
+            out["frame_mask"][b] = ft >= 0
+            jpegs.extend(s.jpeg[max(0, int(x))] for x in ft)
+            out["proprio"][b] = s.proprio[t]
+            at = t + np.arange(H)
+            out["action_mask"][b] = at < s.ticks
+            out["action"][b] = s.action[np.minimum(at, s.ticks - 1)]
+            for n, arr in s.labels.items():
+                if n in out["labels"]:
+                    out["labels"][n][b] = arr[t]
+            n_issued = int(np.searchsorted(s.instr_tick, t, side="right"))
+            kinds = s.instr_kind[:n_issued]
+            fg = np.flatnonzero(kinds == KIND_IDS["foreground"])
+            others = np.flatnonzero(kinds != KIND_IDS["foreground"])
+            chosen = [int(fg[-1])] if len(fg) else []
+            room = I - len(chosen)
+            chosen += [int(x) for x in others[len(others) - room:]] if room else []
+            for slot, j in enumerate(chosen):
+                out["instr_ids"][b, slot] = s.instr_ids[j]
+                out["instr_mask"][b, slot] = s.instr_mask[j]
+                out["instr_valid"][b, slot] = True
+                out["instr_kind"][b, slot] = s.instr_kind[j]
+                out["instr_guard"][b, slot] = s.instr_guard[j]
+                out["instr_age"][b, slot] = t - s.instr_tick[j]
+            if K:
+                n_done = int(np.searchsorted(s.ev[:, 4], t, side="right"))
+                past = s.ev[max(0, n_done - K):n_done]
+                m = len(past)
+                if m:
+                    for col, f in enumerate(("verb", "arm", "obj_id", "obj_class", "tick")):
+                        out[f"hist_{f}"][b, K - m:] = past[:, col]
+                    out["hist_valid"][b, K - m:] = True
+        return out, jpegs
