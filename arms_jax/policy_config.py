@@ -6,21 +6,55 @@ from __future__ import annotations
 
 import dataclasses
 
+from arms_jax.plumbing.errors import ConfigError
 from arms_jax.plumbing.sections import one_of, ranged
 
 
 @dataclasses.dataclass(frozen=True)
 class PolicyConfig:
-    """Which context modules run, memory capacity and mode, and the control scheme."""
+    """Which context modules run, memory capacity and mode, and the control scheme.
+
+    memory_mode: full, none (w/o memory), no_agent_tags (arm and tick dropped),
+      no_temporal_order (tick, order and ordinals dropped); see arms_jax.memory.
+    memory_capacity: raw memory entries K (consolidated summaries come on top,
+      one cell per verb x class x arm).
+    memory_sentence_len / memory_sentence_items: tokens of the recall sentence
+      and how many matching entries it names (the answer first).
+    state_sentence_len: tokens of the embodied-state sentence.
+    embodied_state: False = the w/o embodied-state head ablation (its segment
+      is removed from the context).
+    hard_interrupt: a fired guard stops both arms and runs serially.
+    executor: "skill" = a begun arm latches (target slot, destination) and the
+      scripted skill moves it; "flow" = the arm executes its 7 columns of the
+      backbone's flow-matching chunk tick by tick.
+    backbone_stride: 0 = event-driven (the backbone runs only when a gate
+      fires, an instruction arrives or an arm's work runs out); n > 0 = also
+      every n ticks (the Fixed-rate baseline; 1 = every tick).
+    gate_threshold: trigger probability above which a guard's gate is on.
+    instr_len: tokens per instruction slot (tag + text).
+    """
     memory_mode: str = one_of("full", ("full", "none", "no_agent_tags", "no_temporal_order"))
     memory_capacity: int = ranged(16, lo=1)
+    memory_sentence_len: int = ranged(128, lo=8)
+    memory_sentence_items: int = ranged(3, lo=1)
+    state_sentence_len: int = ranged(96, lo=8)
     embodied_state: bool = True
     hard_interrupt: bool = False
+    # Control scheme (arms_jax.policy): how decisions become joint targets and when the backbone runs.
+    executor: str = one_of("skill", ("skill", "flow"))
+    backbone_stride: int = ranged(0, lo=0)
+    gate_threshold: float = ranged(0.5, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
+    instr_len: int = ranged(64, lo=8)
+
+    def validate(self) -> None:
+        if self.memory_sentence_items > self.memory_capacity:
+            raise ConfigError(f"policy.memory_sentence_items: expected <= policy.memory_capacity "
+                              f"({self.memory_capacity}), got {self.memory_sentence_items}")
 
 
 PRESETS: dict[str, PolicyConfig] = {
-    "tiny": PolicyConfig(),
+    "tiny": PolicyConfig(memory_capacity=8, memory_sentence_items=2, memory_sentence_len=96),
     "small": PolicyConfig(),
-    "base": PolicyConfig(),
-    "pi05": PolicyConfig(),
+    "base": PolicyConfig(memory_capacity=32),
+    "pi05": PolicyConfig(memory_capacity=32),
 }
