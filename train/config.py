@@ -64,6 +64,23 @@ class TrainConfig:
     frozen: tuple[str, ...] = ()
     checkpoint_every: int = ranged(1000, lo=1)
     keep_checkpoints: int = ranged(3, lo=1)
+    # Loss weights (train/loss.py): flow matching on the action chunk, trigger-gate BCE,
+    # per-arm primitive CE, collision BCE, memory-retrieval CE, per-arm mode CE.
+    w_flow: float = ranged(1.0, lo=0.0)
+    w_gate: float = ranged(0.5, lo=0.0)
+    w_primitive: float = ranged(0.5, lo=0.0)
+    w_collision: float = ranged(0.5, lo=0.0)
+    w_retrieval: float = ranged(0.5, lo=0.0)
+    w_mode: float = ranged(0.5, lo=0.0)
+    # Per sample, each droppable context segment (state, memory) is removed with this
+    # probability, so one model can be evaluated with those segments ablated.
+    context_dropout: float = ranged(0.1, lo=0.0, hi=1.0)
+    # Run loop (train/loop.py).
+    eval_every: int = ranged(500, lo=1)                 # validate on the held-out split every N steps
+    eval_batches: int = ranged(8, lo=1)                 # at most this many validation batches per pass
+    log_every: int = ranged(10, lo=1)                   # metrics read back from the device every N steps
+    nan_patience: int = ranged(5, lo=1)                 # this many non-finite steps in a row stop the run
+    fsdp: int = ranged(1, lo=1)                         # size of the mesh's 'fsdp' axis (params sharded on it)
 
     def validate(self) -> None:
         if self.batch_size % self.grad_accum:
@@ -77,7 +94,7 @@ class TrainConfig:
 
 PRESETS: dict[str, TrainConfig] = {
     "tiny": TrainConfig(steps=200, batch_size=8, lr=1e-3, warmup_steps=10,
-                        checkpoint_every=100, weight_decay=1e-4),
+                        checkpoint_every=100, weight_decay=1e-4, eval_every=50, eval_batches=2),
     "small": TrainConfig(steps=5000, batch_size=64, lr=3e-4, warmup_steps=200,
                          checkpoint_every=1000, ema_decay=0.999),
     "base": TrainConfig(steps=20000, batch_size=128, lr=1e-4, warmup_steps=1000,
