@@ -5,30 +5,70 @@ Owned by `sim_mjx`; extend fields here, keep `PRESETS` complete.
 from __future__ import annotations
 
 import dataclasses
+from typing import Optional
 
+from arms_jax.plumbing.errors import ConfigError, did_you_mean
 from arms_jax.plumbing.sections import one_of, ranged
 
 
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
-    """The batched dual-arm world: envs, physics backend, control rate, camera."""
+    """The batched dual-arm world: envs, physics backend, control rate, objects, camera.
+
+    `num_slots` object free bodies are allocated (slot i hosts classes of kind
+    `objects.KINDS[i % 4]`); docs/BENCHMARKS.md "World: object slots" gives the
+    measurement behind the default. `mjcf_override` names an MJCF file used
+    instead of the generated scene (it must keep the generated names).
+    `object_classes` restricts which classes streams may place (empty: all).
+    """
     num_envs: int = ranged(8, lo=1)
     impl: str = one_of("jax", ("jax", "warp"))
     ctrl_dt: float = ranged(0.02, lo=0.0, lo_open=True)
-    # Head camera (sim_mjx/camera.py): image size in pixels and vertical field of view in degrees.
-    camera_width: int = ranged(64, lo=1, hi=1024)
-    camera_height: int = ranged(64, lo=1, hi=1024)
-    camera_fov: float = ranged(60.0, lo=0.0, hi=180.0, lo_open=True, hi_open=True)
-    # Arm-arm contact queries (sim_mjx/contacts.py): collision label when the
-    # signed distance is below contact_margin (metres); look-ahead ticks of the plan.
-    contact_margin: float = ranged(0.01, lo=0.0)
-    contact_horizon: int = ranged(10, lo=1)
+    physics_dt: float = ranged(0.005, lo=0.0, hi=0.02, lo_open=True)
+    solver_iterations: int = ranged(4, lo=1, hi=100)
+    ls_iterations: int = ranged(6, lo=1, hi=100)
+    num_slots: int = ranged(4, lo=1, hi=16)
+    object_classes: tuple[str, ...] = ()
+    camera: bool = False
+    wrist_cameras: bool = False
+    camera_width: int = ranged(64, lo=8, hi=1024)
+    camera_height: int = ranged(64, lo=8, hi=1024)
+    camera_fovy: float = ranged(70.0, lo=10.0, hi=150.0)
+    mjcf_override: Optional[str] = None
+    # Arm-arm contact queries (sim_mjx/contacts.py): the collision label is
+    # "signed distance < contact_margin" (m), looking contact_horizon ticks ahead.
+    contact_margin: float = ranged(0.01, lo=0.0, hi=0.5)
+    contact_horizon: int = ranged(10, lo=1, hi=200)
+
+    @property
+    def substeps(self) -> int:
+        """Physics steps per control tick."""
+        return int(round(self.ctrl_dt / self.physics_dt))
+
+    def validate(self) -> None:
+        n = self.ctrl_dt / self.physics_dt
+        if abs(n - round(n)) > 1e-6:
+            raise ConfigError(f"sim.physics_dt: expected a divisor of sim.ctrl_dt={self.ctrl_dt}, "
+                              f"got {self.physics_dt}")
+        from sim_mjx.objects import CLASS_NAMES  # local: objects imports trimesh
+        for name in self.object_classes:
+            if name not in CLASS_NAMES:
+                raise ConfigError(f"sim.object_classes: expected names from {', '.join(CLASS_NAMES)}, "
+                                  f"got {name!r}" + did_you_mean(name, CLASS_NAMES))
 
 
 @dataclasses.dataclass(frozen=True)
 class StreamConfig:
-    """The staged never-reset stream: length and event program."""
-    ticks: int = ranged(1500, lo=1)
+    """The staged stream episodes (sim_mjx.streams): length, event spacing, instruction templates.
+
+    ticks: ticks per episode (50 Hz); skill_ticks: the ticks one pick-and-place
+    takes, by which the composer spaces its events (the stream families need
+    ticks >= 5 * skill_ticks); instructions: a template file replacing
+    sim_mjx/data/instructions.json (same keys).
+    """
+    ticks: int = ranged(1300, lo=1)
+    skill_ticks: int = ranged(260, lo=1)
+    instructions: Optional[str] = None
 
 
 PRESETS: dict[str, SimConfig] = {
@@ -39,7 +79,7 @@ PRESETS: dict[str, SimConfig] = {
 }
 
 STREAM_PRESETS: dict[str, StreamConfig] = {
-    "tiny": StreamConfig(ticks=600),
+    "tiny": StreamConfig(),
     "small": StreamConfig(),
     "base": StreamConfig(),
     "pi05": StreamConfig(),

@@ -192,6 +192,9 @@ class _Builder:
             pad = [jnp.full(jnp.shape(vals[0]) if vals else (), fill, dtype)] * (n - len(vals))
             return jnp.stack(vals + pad)
         ev, ins = self.ev, self.ins
+        last = self.comp.length - 1  # only short test configs reach it: real lengths are checked to fit
+        for r in ev + ins:
+            r["tick"] = jnp.minimum(r["tick"], last)
         return StreamProgram(
             family=jnp.int32(self.family), length=jnp.int32(self.comp.length),
             ev_valid=jnp.arange(E) < len(ev),
@@ -228,10 +231,11 @@ def _family_a(key, comp: Composer) -> StreamProgram:
     kind_pick = jax.random.bernoulli(b.split())
     s_f, c_f = _fruit_slot_and_class(b, kind_pick)
     # events must be appended with a static slot: place both candidates' data via where
-    t_f = _uniform_int(b.split(), 40, comp.skill_ticks)
+    t_f = _uniform_int(b.split(), comp.skill_ticks // 6, comp.skill_ticks)
     b.place(s_f, c_f, t_f, "right")
     distractor = _choice(b.split(), comp.class_mask("box", exclude_category=FRUIT))
-    b.place(comp.slots("box")[0], distractor, _uniform_int(b.split(), 40, 2 * comp.skill_ticks), "right")
+    b.place(comp.slots("box")[0], distractor, _uniform_int(b.split(), comp.skill_ticks // 6, 2 * comp.skill_ticks),
+            "right")
     b.say(FG, 0, what=CATEGORIES.index("cup"), by_class=False, dest=BOX)
     b.say(GUARD, 0, what=jnp.where(by_class, c_f, FRUIT), by_class=by_class, dest=BIN,
           priority=jax.random.randint(b.split(), (), 0, language.PRIORITY_TIERS))
@@ -246,7 +250,7 @@ def _family_b(key, comp: Composer) -> StreamProgram:
     # A distinct second fruit comes from the other geom kind, so it always differs in class.
     s2, c_other = _fruit_slot_and_class(b, jnp.where(same, kind_pick, ~kind_pick), 1)
     c2 = jnp.where(same, c1, c_other)
-    t1 = _uniform_int(b.split(), 20, 80)
+    t1 = _uniform_int(b.split(), comp.skill_ticks // 13, comp.skill_ticks // 3)
     t2 = t1 + _uniform_int(b.split(), comp.skill_ticks // 2, comp.skill_ticks)
     first_left = jax.random.bernoulli(b.split())
     # Zones decide which arm can stow which object (each side is out of the other arm's easy reach).
@@ -254,7 +258,7 @@ def _family_b(key, comp: Composer) -> StreamProgram:
     b.place(s1, c1, jnp.where(first_left, t1, t2), "left")
     b.place(s2, c2, jnp.where(first_left, t2, t1), "right")
     b.place(comp.slots("box")[0], _choice(b.split(), comp.class_mask("box", exclude_category=FRUIT)),
-            _uniform_int(b.split(), 60, 2 * comp.skill_ticks), "middle")
+            _uniform_int(b.split(), comp.skill_ticks // 4, 2 * comp.skill_ticks), "middle")
     b.say(GUARD, 0, what=FRUIT, by_class=False, dest=BIN)
     t_recall = jnp.maximum(t1, t2) + 2 * comp.skill_ticks
     which = jax.random.randint(b.split(), (), 0, 3)  # 0 ordinal, 1 class, 2 arm
@@ -274,10 +278,11 @@ def _family_c(key, comp: Composer) -> StreamProgram:
     cls = _choice(b.split(), comp.class_mask("box"))
     box_slots = comp.slots("box")
     b.place(box_slots[0], cls, 0, "right")
-    t_dup = comp.skill_ticks + _uniform_int(b.split(), 20, 80)
+    t_dup = comp.skill_ticks + _uniform_int(b.split(), comp.skill_ticks // 13, comp.skill_ticks // 3)
     b.place(box_slots[1], cls, t_dup, "middle")
     b.say(FG, 0, what=cls, by_class=True, dest=TRAY)
-    b.say(RELOCATE, t_dup + _uniform_int(b.split(), 20, 60), what=cls, by_class=True, dest=BIN)
+    b.say(RELOCATE, t_dup + _uniform_int(b.split(), comp.skill_ticks // 13, comp.skill_ticks // 4), what=cls,
+          by_class=True, dest=BIN)
     return b.build()
 
 
@@ -288,9 +293,9 @@ def _family_d(key, comp: Composer) -> StreamProgram:
     kind_pick = jax.random.bernoulli(b.split())
     s1, c1 = _fruit_slot_and_class(b, kind_pick, 0)
     s2, c2 = _fruit_slot_and_class(b, ~kind_pick, 1)
-    t1 = _uniform_int(b.split(), 20, 60)
+    t1 = _uniform_int(b.split(), comp.skill_ticks // 13, comp.skill_ticks // 4)
     t2 = t1 + _uniform_int(b.split(), comp.skill_ticks // 6, comp.skill_ticks // 3)
-    t3 = t2 + _uniform_int(b.split(), 5, comp.skill_ticks // 6)
+    t3 = t2 + _uniform_int(b.split(), comp.skill_ticks // 50, comp.skill_ticks // 6)
     b.place(s1, c1, t1, "right")
     b.place(s2, c2, t2, "middle")
     block = _choice(b.split(), comp.class_mask("box", exclude_category=FRUIT))
@@ -330,3 +335,43 @@ def instructions(program: StreamProgram, split: str, class_names: tuple[str, ...
                              priority=int(p.in_priority[n]), paraphrase=int(p.in_paraphrase[n]))
         out.append((int(p.in_tick[n]), language.render(ins, split, class_names, CATEGORIES, path), ins.kind))
     return out
+
+
+# ------------------------------------------------------------------ staging
+
+def _yaw_quat(yaw: jax.Array) -> jax.Array:
+    return jnp.stack([jnp.cos(yaw / 2), 0.0 * yaw, 0.0 * yaw, jnp.sin(yaw / 2)])
+
+
+def _quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return jnp.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                      w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+
+
+def stage(env, state, program: StreamProgram):
+    """Apply the person's appearances due at the state's tick: place each object on the table.
+
+    One env, unbatched (vmap for a batch); call before `env.step` every tick.
+    The object rests upright at its class's rest height, rotated by the
+    program's yaw, and carries the program's object id as its slot uid.
+    """
+    table = objects.class_table()
+    half_h = jnp.asarray(table["rest_half_height"])
+    rest_q = jnp.asarray(table["rest_quat"])
+    t = state.info["t"]
+
+    def place(e, st):
+        due = program.ev_valid[e] & (program.ev_tick[e] == t)
+        cls = program.ev_class[e]
+        pos = jnp.concatenate([program.ev_pos[e], half_h[cls][None] + env.scene.table_height])
+        quat = _quat_mul(_yaw_quat(program.ev_yaw[e]), rest_q[cls])
+        placed = env.place_object(st, program.ev_slot[e], cls, pos, quat, uid=program.ev_obj[e])
+        return jax.tree.map(lambda a, b: jnp.where(due, a, b), placed, st)
+    return jax.lax.fori_loop(0, MAX_EVENTS, place, state)
+
+
+def active_instructions(program: StreamProgram, t: jax.Array) -> jax.Array:
+    """bool[N]: instructions spoken at or before tick `t`."""
+    return program.in_valid & (program.in_tick <= t)

@@ -52,3 +52,12 @@ def test_console_script_and_module_entry_agree():
     assert json.loads(out)["presets"] == ["tiny", "small", "base", "pi05"]
     bad = subprocess.run([sys.executable, "-m", "arms_jax", "info", "--bogus"], capture_output=True, text=True)
     assert bad.returncode == 2 and "unrecognized argument '--bogus'" in bad.stderr
+
+
+def test_info_model_counts_without_allocating(capsys):
+    assert cli.main(["info", "--model", "pi05", "--json"]) == 0
+    params = json.loads(capsys.readouterr().out)["model"]["params"]
+    openpi_total = 3_353_433_872  # openpi's pi0.5, counted from its code (FACTS.md)
+    assert abs(params["total"] - openpi_total) / openpi_total < 0.005
+    assert cli.main(["info", "--model", "pi5"]) == 1
+    assert "did you mean 'pi05'" in capsys.readouterr().err

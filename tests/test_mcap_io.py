@@ -17,7 +17,7 @@ from train.synthetic import synthetic_record
 
 @pytest.fixture(scope="module")
 def written(tmp_path_factory):
-    rec = synthetic_record("s000", seed=3, ticks=50, height=32, width=32, depth=True)
+    rec = synthetic_record("s000", seed=3, ticks=50, height=32, width=32, depth=True, seg=True)
     path = tmp_path_factory.mktemp("mcap") / "s000.mcap"
     info = mcap_io.write_stream(path, rec, jpeg_quality=95)
     return rec, path, info
@@ -34,6 +34,7 @@ def test_round_trip_is_exact_except_jpeg(written):
     np.testing.assert_array_equal(back.proprio, rec.proprio)
     np.testing.assert_array_equal(back.action, rec.action)
     np.testing.assert_array_equal(back.depth, rec.depth)
+    np.testing.assert_array_equal(back.seg, rec.seg)  # segmentation is lossless (PNG)
     assert set(back.labels) == set(rec.labels)
     for name, arr in rec.labels.items():
         assert back.labels[name].dtype == arr.dtype
@@ -73,6 +74,7 @@ def test_independent_reader_sees_foxglove_schemas_valid_json_and_times(written):
                 assert [j["name"] for j in msg["joints"]] == list(mcap_io.ALOHA_JOINTS)
     assert schema_of["/camera/head/compressed"] == "foxglove.CompressedImage"
     assert schema_of["/camera/head/depth"] == "foxglove.RawImage"
+    assert schema_of["/camera/head/segmentation"] == "foxglove.CompressedImage"
     assert schema_of["/joint_states"] == "foxglove.JointStates"
     T = rec.ticks
     for topic in ["/camera/head/compressed", "/joint_states", "/action", *("/labels/" + n for n in rec.labels)]:

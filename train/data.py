@@ -77,6 +77,8 @@ class _Stream:
     instr_ids: np.ndarray         # i32[N, L]
     instr_mask: np.ndarray        # bool[N, L]
     ev: np.ndarray                # i32[E, 5] (verb, arm, obj_id, obj_class, tick), sorted by tick
+    instr_slot: np.ndarray        # i32[N] fixed instruction slot (-1: assign newest-first)
+    seg: Optional[np.ndarray] = None  # i16[T, H, W] segmentation codes, if the dataset has them
 
 
 def _prepare(path: Path, entry: dict, index: int, cfg: DataConfig, vocab: dict[str, dict[str, int]],
@@ -103,7 +105,7 @@ def _prepare(path: Path, entry: dict, index: int, cfg: DataConfig, vocab: dict[s
         instr_guard=np.array([int(d.get("guard_id", -1)) for d in instr], np.int32),
         instr_ids=np.stack([e[0] for e in enc]) if enc else np.zeros((0, L), np.int32),
         instr_mask=np.stack([e[1] for e in enc]) if enc else np.zeros((0, L), bool),
-        ev=ev)
+        ev=ev, instr_slot=np.array([int(d.get("slot", -1)) for d in instr], np.int32), seg=sh.seg)
 
 
 def decode_frames(jpegs: list[bytes]) -> np.ndarray:
@@ -128,9 +130,12 @@ class Loader:
       hist_verb, hist_arm, hist_obj_id, hist_obj_class, hist_tick i32[B,K], hist_valid bool[B,K]
         (newest last; verb / class ids index `vocab`),
       tick i32[B], stream i32[B] (index into `stream_ids`), valid bool[B] (False: padding
-        of a final partial batch when `epochs` is finite).
-    Slot 0 of the instructions holds the latest foreground instruction issued at or
-    before t; slots 1.. the newest guard / recall instructions in issue order.
+        of a final partial batch when `epochs` is finite),
+      seg i16[B,F,H_img,W_img] segmentation codes (only when every stream has them).
+    Instructions that carry a `slot` field (the stream composer's instruction index,
+    which per-instruction labels such as `trigger` are indexed by) go to that slot.
+    Otherwise slot 0 holds the latest foreground instruction issued at or before t and
+    slots 1.. the newest guard / recall instructions in issue order.
     """
 
     def __init__(self, dataset_dir: str | Path, cfg: DataConfig, *, batch_size: int, split: Optional[str] = "train",
@@ -150,6 +155,7 @@ class Loader:
         ref = self.entries[0]
         self.image_shape = (int(ref["height"]), int(ref["width"]), 3)
         self.label_specs = {n: (tuple(s["shape"]), s["dtype"]) for n, s in sorted(ref["labels"].items())}
+        self.has_seg = all(e.get("has_seg", False) for e in self.entries)
         verbs, classes = set(), set()
         for e in self.index["streams"]:  # vocabularies over all splits, so train and val agree
             verbs |= set(e["summary"].get("event_verbs", {}))
@@ -183,6 +189,8 @@ class Loader:
         for f in ("verb", "arm", "obj_id", "obj_class", "tick"):
             out[f"hist_{f}"] = ((B, K), i32)
         out["hist_valid"] = ((B, K), b)
+        if self.has_seg:
+            out["seg"] = ((B, c.frames, *self.image_shape[:2]), np.dtype(np.int16))
         return out
 
     # -- workers
@@ -339,6 +347,8 @@ class Loader:
             ft = t + offsets
             out["frame_mask"][b] = ft >= 0
             jpegs.extend(s.jpeg[max(0, int(x))] for x in ft)
+            if self.has_seg:
+                out["seg"][b] = s.seg[np.maximum(ft, 0)]
             out["proprio"][b] = s.proprio[t]
             at = t + np.arange(H)
             out["action_mask"][b] = at < s.ticks
@@ -350,10 +360,16 @@ class Loader:
             kinds = s.instr_kind[:n_issued]
             fg = np.flatnonzero(kinds == KIND_IDS["foreground"])
             others = np.flatnonzero(kinds != KIND_IDS["foreground"])
-            chosen = [int(fg[-1])] if len(fg) else []
-            room = I - len(chosen)
-            chosen += [int(x) for x in others[len(others) - room:]] if room else []
-            for slot, j in enumerate(chosen):
+            fixed = s.instr_slot[:n_issued]
+            if len(fixed) and (fixed >= 0).all():
+                keep = fixed < I
+                placed = list(zip(fixed[keep].tolist(), np.flatnonzero(keep).tolist()))
+            else:
+                chosen = [int(fg[-1])] if len(fg) else []
+                room = I - len(chosen)
+                chosen += [int(x) for x in others[len(others) - room:]] if room else []
+                placed = list(enumerate(chosen))
+            for slot, j in placed:
                 out["instr_ids"][b, slot] = s.instr_ids[j]
                 out["instr_mask"][b, slot] = s.instr_mask[j]
                 out["instr_valid"][b, slot] = True

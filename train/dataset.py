@@ -71,6 +71,7 @@ def _entry(dataset_dir: Path, path: Path) -> dict[str, Any]:
     return {"id": hdr["stream_id"], "file": path.relative_to(dataset_dir).as_posix(),
             "ticks": int(hdr["ticks"]), "family": hdr["family"], "seed": int(hdr["seed"]),
             "height": int(hdr["height"]), "width": int(hdr["width"]), "has_depth": hdr["has_depth"] == "true",
+            "has_seg": hdr.get("has_seg") == "true",
             "code_version": hdr["code_version"], "bytes": path.stat().st_size,
             "sha256": mcap_io.file_sha256(path), "labels": labels, "summary": summary}
 

@@ -7,6 +7,7 @@ tick * dt in nanoseconds):
 |---|---|---|
 | `/camera/head/compressed` | `foxglove.CompressedImage` (JPEG, base64) | yes |
 | `/camera/head/depth` | `foxglove.RawImage` (`32FC1`, metres; only if depth) | yes |
+| `/camera/head/segmentation` | `foxglove.CompressedImage` (PNG of code + SEG_OFFSET; only if seg) | yes |
 | `/joint_states` | `foxglove.JointStates` (14 ALOHA joints, proprio) | yes |
 | `/action` | `arms.Action` (14 floats) | yes |
 | `/labels/<name>` | `arms.Label.<name>` (value with fixed shape/dtype) | yes |
@@ -53,6 +54,8 @@ LABEL_DTYPES = ("bool", "int32", "float32")
 
 TOPIC_RGB = "/camera/head/compressed"
 TOPIC_DEPTH = "/camera/head/depth"
+TOPIC_SEG = "/camera/head/segmentation"
+SEG_OFFSET = 16  # seg codes (>= -SEG_OFFSET) are stored as uint8 code + SEG_OFFSET in a lossless PNG
 TOPIC_JOINTS = "/joint_states"
 TOPIC_ACTION = "/action"
 TOPIC_INSTR = "/instructions"
@@ -84,6 +87,8 @@ class StreamRecord:
         `config` (JSON-able dict) and `code_version` (str); `split` is optional
         (the dataset index is the authority on splits).
       depth: optional f16[T, H, W] depth in metres.
+      seg: optional i16[T, H, W] per-pixel segmentation codes (sim_mjx.camera.seg_codes:
+        object slot >= 0, background and fixed parts negative).
     """
     rgb: np.ndarray
     proprio: np.ndarray
@@ -93,6 +98,7 @@ class StreamRecord:
     events: list[dict[str, Any]]
     meta: dict[str, Any]
     depth: Optional[np.ndarray] = None
+    seg: Optional[np.ndarray] = None
 
     @property
     def ticks(self) -> int:
@@ -106,6 +112,11 @@ class StreamRecord:
         _check_array(self.action, f"{where}.action", np.float32, (T, NUM_JOINTS))
         if self.depth is not None:
             _check_array(self.depth, f"{where}.depth", np.float16, (T,) + self.rgb.shape[1:3])
+        if self.seg is not None:
+            _check_array(self.seg, f"{where}.seg", np.int16, (T,) + self.rgb.shape[1:3])
+            if self.seg.size and (self.seg.min() < -SEG_OFFSET or self.seg.max() > 255 - SEG_OFFSET):
+                raise DataError(f"{where}.seg: expected codes in [{-SEG_OFFSET}, {255 - SEG_OFFSET}], "
+                                f"got [{self.seg.min()}, {self.seg.max()}]")
         for key in ("proprio", "action"):
             if not np.all(np.isfinite(getattr(self, key))):
                 raise DataError(f"{where}.{key}: expected finite values, got NaN/Inf")
@@ -291,6 +302,22 @@ def decode_jpeg(data: bytes) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
+def encode_seg(seg: np.ndarray) -> bytes:
+    """Lossless PNG bytes of one i16[H, W] segmentation frame (stored as code + SEG_OFFSET)."""
+    ok, buf = cv2.imencode(".png", (seg.astype(np.int16) + SEG_OFFSET).astype(np.uint8))
+    if not ok:
+        raise DataError(f"seg: PNG encoding failed for a frame of shape {seg.shape}")
+    return buf.tobytes()
+
+
+def decode_seg(data: bytes) -> np.ndarray:
+    """i16[H, W] segmentation codes from PNG bytes; DataError if they are not a PNG image."""
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None or img.ndim != 2:
+        raise DataError("seg: a frame is not a decodable single-channel PNG image")
+    return img.astype(np.int16) - SEG_OFFSET
+
+
 def encode_stream(rec: StreamRecord, *, jpeg_quality: int = 90) -> bytes:
     """The MCAP bytes of `rec` (validated first). See the module docstring for the layout."""
     rec.validate()
@@ -305,6 +332,7 @@ def encode_stream(rec: StreamRecord, *, jpeg_quality: int = 90) -> bytes:
     T, H, W = rec.ticks, rec.rgb.shape[1], rec.rgb.shape[2]
     ch_rgb = channel(TOPIC_RGB, SCHEMA_COMPRESSED_IMAGE)
     ch_depth = channel(TOPIC_DEPTH, SCHEMA_RAW_IMAGE) if rec.depth is not None else None
+    ch_seg = channel(TOPIC_SEG, SCHEMA_COMPRESSED_IMAGE) if rec.seg is not None else None
     ch_joint = channel(TOPIC_JOINTS, SCHEMA_JOINT_STATES)
     ch_act = channel(TOPIC_ACTION, SCHEMA_ACTION)
     ch_instr = channel(TOPIC_INSTR, SCHEMA_INSTRUCTION)
@@ -335,6 +363,9 @@ def encode_stream(rec: StreamRecord, *, jpeg_quality: int = 90) -> bytes:
             put(ch_depth, t, {"timestamp": ts, "frame_id": "head_camera", "width": W, "height": H,
                               "encoding": "32FC1", "step": 4 * W,
                               "data": base64.b64encode(d.tobytes()).decode()})
+        if ch_seg is not None:
+            put(ch_seg, t, {"timestamp": ts, "frame_id": "head_camera", "format": "png",
+                            "data": base64.b64encode(encode_seg(rec.seg[t])).decode()})
         put(ch_joint, t, {"timestamp": ts, "joints": [{"name": n, "position": p}
                                                       for n, p in zip(ALOHA_JOINTS, proprio[t])]})
         put(ch_act, t, {"timestamp": ts, "tick": t, "action": action[t]})
@@ -350,7 +381,8 @@ def encode_stream(rec: StreamRecord, *, jpeg_quality: int = 90) -> bytes:
         "format": FORMAT, "stream_id": str(meta["stream_id"]), "family": str(meta["family"]),
         "seed": str(meta["seed"]), "split": str(meta.get("split", "")),
         "code_version": str(meta["code_version"]), "ticks": str(T), "height": str(H), "width": str(W),
-        "has_depth": str(rec.depth is not None).lower(), "dt": repr(DT),
+        "has_depth": str(rec.depth is not None).lower(), "has_seg": str(rec.seg is not None).lower(),
+        "dt": repr(DT),
         "instructions": str(len(rec.instructions)), "events": str(len(rec.events))})
     w.add_metadata("arms.meta", {"json": json.dumps(meta, sort_keys=True)})
     w.add_metadata("arms.config", {"json": json.dumps(meta["config"], sort_keys=True)})
@@ -403,6 +435,7 @@ class Shard:
     instructions: list[dict[str, Any]]
     events: list[dict[str, Any]]
     depth: Optional[np.ndarray] = None
+    seg: Optional[np.ndarray] = None
 
     @property
     def ticks(self) -> int:
@@ -413,7 +446,7 @@ class Shard:
         rgb = np.stack([decode_jpeg(b) for b in self.jpeg]) if self.jpeg else np.zeros((0, 0, 0, 3), np.uint8)
         return StreamRecord(rgb=rgb, proprio=self.proprio, action=self.action,
                             instructions=self.instructions, labels=self.labels, events=self.events,
-                            meta=self.meta, depth=self.depth)
+                            meta=self.meta, depth=self.depth, seg=self.seg)
 
 
 def read_metadata(path: PathLike) -> dict[str, dict[str, str]]:
@@ -450,9 +483,12 @@ def read_shard(path: PathLike) -> Shard:
     except (KeyError, ValueError) as e:
         raise DataError(f"{path}: metadata is incomplete or not JSON ({type(e).__name__}: {e})") from None
     has_depth = header.get("has_depth") == "true"
+    has_seg = header.get("has_seg") == "true"
     per_tick = {TOPIC_RGB: [], TOPIC_JOINTS: [], TOPIC_ACTION: []}
     if has_depth:
         per_tick[TOPIC_DEPTH] = []
+    if has_seg:
+        per_tick[TOPIC_SEG] = []
     for n in specs:
         per_tick[LABEL_PREFIX + n] = []
     instructions: list[dict] = []
@@ -496,13 +532,16 @@ def read_shard(path: PathLike) -> Shard:
             H, W = int(header["height"]), int(header["width"])
             depth = np.stack([np.frombuffer(base64.b64decode(m["data"]), "<f4").reshape(H, W)
                               for m in per_tick[TOPIC_DEPTH]]).astype(np.float16)
+        seg = None
+        if has_seg:
+            seg = np.stack([decode_seg(base64.b64decode(m["data"], validate=True)) for m in per_tick[TOPIC_SEG]])
     except DataError:
         raise
     except (KeyError, ValueError, TypeError) as e:
         raise DataError(f"{path}: malformed message ({type(e).__name__}: {e})") from None
     return Shard(path=str(path), header=header, meta=meta, label_specs=specs, summary=summary, jpeg=jpeg,
                  proprio=proprio, action=action, labels=labels, instructions=instructions, events=events,
-                 depth=depth)
+                 depth=depth, seg=seg)
 
 
 def read_stream(path: PathLike) -> StreamRecord:

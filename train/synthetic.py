@@ -14,7 +14,8 @@ VERBS = ("stow", "place", "pick")
 
 
 def synthetic_record(stream_id: str, *, seed: int = 0, ticks: int = 50, height: int = 32, width: int = 32,
-                     guards: int = 3, depth: bool = False, family: str | None = None) -> StreamRecord:
+                     guards: int = 3, depth: bool = False, seg: bool = False,
+                     family: str | None = None) -> StreamRecord:
     """A plausible stream of `ticks` ticks: rgb u8[T,H,W,3], proprio/action f32[T,14], labels
     trigger bool[T,G], primitive i32[T,2], collision bool[T], min_dist f32[T],
     recall_target i32[T], priority i32[T,G]; a few instructions and events."""
@@ -61,5 +62,6 @@ def synthetic_record(stream_id: str, *, seed: int = 0, ticks: int = 50, height: 
     meta = {"stream_id": stream_id, "family": fam, "seed": int(seed),
             "config": {"ticks": T, "height": H, "width": W, "guards": G}, "code_version": "test"}
     dep = rng.uniform(0.3, 2.0, (T, H, W)).astype(np.float16) if depth else None
+    sg = rng.integers(-6, 8, (T, H, W)).astype(np.int16) if seg else None
     return StreamRecord(rgb=rgb, proprio=proprio, action=action, instructions=instructions, labels=labels,
-                        events=events, meta=meta, depth=dep)
+                        events=events, meta=meta, depth=dep, seg=sg)

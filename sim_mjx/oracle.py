@@ -1,0 +1,364 @@
+"""The oracle: acts in a staged stream with the scripted expert, and labels every module.
+
+Because the streams are constructed, the construction knows everything a
+policy must infer; the oracle turns that into behaviour and labels:
+
+* a **task table** fixed in size (one row per appearance, one per
+  instruction): foreground items when the foreground is spoken, a guard task
+  when a matching object appears after its guard was set (the trigger), and a
+  recall / relocate task resolved from the *true executed history* at the
+  moment it is spoken;
+* **dispatch**: each free arm takes the best feasible pending task (spoken
+  priority tier first, then arrival), so a fired guard goes to the free arm
+  while the foreground continues, and pending guards are served by tier
+  under overload; feasibility is reach (object and destination within the
+  arm's radius);
+* **serialization**: every tick the contact query runs on both arms'
+  intended motion (`contacts.plan_distance`); on a predicted collision the
+  arm that started later holds still until the path is clear;
+* **labels**: gate target per instruction slot, primitive per arm, the
+  collision flag, the recall target, per-arm decision (mode, slot,
+  destination) and completion events for the memory.
+
+Single-env pure functions (vmap for a batch); `episode` scans a whole
+episode and returns per-tick records.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sim_mjx import contacts, expert, facts, language, objects, streams
+from sim_mjx.scene import ARM_X, ARM_Y
+
+NT = streams.MAX_EVENTS + streams.MAX_INSTR      # task rows: appearances, then instructions
+PENDING, ACTIVE, DONE, FAILED = range(4)
+MODES = ("continue", "begin", "withhold")         # per-arm decision, as models.heads.ARM_MODES
+HISTORY = 16                                      # completed actions the oracle remembers exactly
+RECALL_PRIORITY = 1                               # recall / relocate tier (guards speak theirs)
+VERB_OF_DEST = ("stowed", "boxed", "placed")     # a completed action's verb, by destination receptacle
+
+
+@dataclasses.dataclass(frozen=True)
+class OracleConfig:
+    """reach: max xy distance (m) from an arm's base for an object or destination it serves."""
+    reach: float = 0.60
+    expert: expert.ExpertConfig = expert.ExpertConfig(plan_horizon=16)
+
+
+class OracleState(NamedTuple):
+    """Task table [NT], per-arm assignment [2], exact history [HISTORY], the expert's state."""
+    expert: expert.ExpertState
+    task_valid: jax.Array
+    task_kind: jax.Array       # language kind index
+    task_uid: jax.Array        # object id acted on
+    task_dest: jax.Array       # receptacle index
+    task_prio: jax.Array
+    task_release: jax.Array    # tick it became available (the trigger tick for guards)
+    task_status: jax.Array
+    task_arm: jax.Array
+    task_start: jax.Array
+    task_end: jax.Array
+    arm_task: jax.Array        # [2] row or -1
+    arm_cmd: jax.Array         # [2] command ids issued
+    arm_start: jax.Array       # [2] tick the current task started
+    hist_uid: jax.Array
+    hist_arm: jax.Array
+    hist_class: jax.Array
+    hist_dest: jax.Array
+    hist_tick: jax.Array
+    hist_n: jax.Array
+    paused: jax.Array          # [2]
+    last_action: jax.Array     # [14]
+    prev_pinch: jax.Array      # [2,3]
+
+
+def init(scene) -> OracleState:
+    """Empty task table and history, both arms idle at home."""
+    z = lambda n, v, d=jnp.int32: jnp.full((n,), v, d)  # noqa: E731
+    return OracleState(
+        expert=expert.expert_init(scene),
+        task_valid=z(NT, False, bool), task_kind=z(NT, 0), task_uid=z(NT, -1), task_dest=z(NT, 0),
+        task_prio=z(NT, 0), task_release=z(NT, -1), task_status=z(NT, PENDING), task_arm=z(NT, -1),
+        task_start=z(NT, -1), task_end=z(NT, -1),
+        arm_task=z(2, -1), arm_cmd=z(2, 0), arm_start=z(2, -1),
+        hist_uid=z(HISTORY, -1), hist_arm=z(HISTORY, -1), hist_class=z(HISTORY, -1), hist_dest=z(HISTORY, -1),
+        hist_tick=z(HISTORY, -1), hist_n=jnp.int32(0),
+        paused=z(2, False, bool), last_action=jnp.asarray(scene.home_qpos14, jnp.float32),
+        # a fresh mjx.Data has no site poses yet: the first tick's speed is unknown (0)
+        prev_pinch=jnp.full((2, 3), jnp.nan, jnp.float32))
+
+
+# ------------------------------------------------------------------ tasks
+
+def _matches(program: streams.StreamProgram, n, e) -> jax.Array:
+    """Whether appearance e's class satisfies instruction n's `what` (class or category)."""
+    cls = program.ev_class[e]
+    cat = jnp.asarray(streams.CLASS_CATEGORY)[cls]
+    return jnp.where(program.in_by_class[n], cls == program.in_what[n], cat == program.in_what[n])
+
+
+def _resolve(os: OracleState, program: streams.StreamProgram, n) -> jax.Array:
+    """The object id instruction n (recall / relocate) refers to, from the executed history; -1 if none."""
+    k = jnp.arange(HISTORY)
+    done = k < os.hist_n
+    kind = program.in_kind[n]
+    stowed = done & (os.hist_dest == streams.BIN)
+    by_class = stowed & (os.hist_class == program.in_what[n])
+    by_arm = stowed & (os.hist_arm == program.in_arm[n])
+    moved = done & (os.hist_class == program.in_what[n])
+    sel = jnp.select([kind == streams.RECALL_ORD, kind == streams.RECALL_CLASS, kind == streams.RECALL_ARM],
+                     [stowed, by_class, by_arm], moved)
+    count = jnp.sum(sel)
+    rank = jnp.cumsum(sel) - 1                      # 0-based order among the selected entries
+    ordinal = program.in_ordinal[n]
+    # first = 0, second = 1, last = count-1; arm and relocate queries take the latest entry
+    want = jnp.where((kind == streams.RECALL_ORD) | (kind == streams.RECALL_CLASS),
+                     jnp.where(ordinal == 2, count - 1, ordinal), count - 1)
+    hit = sel & (rank == want)
+    return jnp.where(hit.any() & (want >= 0) & (want < count), os.hist_uid[jnp.argmax(hit)], -1)
+
+
+def _open_tasks(os: OracleState, program: streams.StreamProgram, t, slot_uid) -> OracleState:
+    """Create the tasks that tick t brings: triggers of appearances, spoken instructions."""
+    E = streams.MAX_EVENTS
+    valid, kind, uid, dest, prio, rel = (os.task_valid, os.task_kind, os.task_uid, os.task_dest,
+                                         os.task_prio, os.task_release)
+    spoken = program.in_valid & (program.in_tick <= t)
+    guard = spoken & (program.in_kind == streams.GUARD)
+    for e in range(E):
+        appears = program.ev_valid[e] & (program.ev_tick[e] == t)
+        hits = jnp.array([guard[n] & _matches(program, n, e) & (program.in_tick[n] <= program.ev_tick[e])
+                          for n in range(streams.MAX_INSTR)])
+        best = jnp.argmax(jnp.where(hits, program.in_priority, -1))
+        new = appears & hits.any() & ~valid[e]
+        # the foreground claims objects present when it is spoken
+        fg_now = jnp.array([program.in_valid[n] & (program.in_tick[n] == t) & (program.in_kind[n] == streams.FG)
+                            & _matches(program, n, e) for n in range(streams.MAX_INSTR)])
+        present = program.ev_valid[e] & (program.ev_tick[e] <= t)
+        fg = present & fg_now.any() & ~valid[e] & ~new
+        fg_n = jnp.argmax(fg_now)
+        valid = valid.at[e].set(valid[e] | new | fg)
+        kind = kind.at[e].set(jnp.where(new, streams.GUARD, jnp.where(fg, streams.FG, kind[e])))
+        uid = uid.at[e].set(jnp.where(new | fg, program.ev_obj[e], uid[e]))
+        dest = dest.at[e].set(jnp.where(new, program.in_dest[best], jnp.where(fg, program.in_dest[fg_n], dest[e])))
+        prio = prio.at[e].set(jnp.where(new, program.in_priority[best], jnp.where(fg, 0, prio[e])))
+        rel = rel.at[e].set(jnp.where(new | fg, t, rel[e]))
+    for n in range(streams.MAX_INSTR):
+        row = E + n
+        now = program.in_valid[n] & (program.in_tick[n] == t) & (program.in_kind[n] >= streams.RECALL_ORD)
+        target = _resolve(os, program, n)
+        new = now & (target >= 0)
+        valid = valid.at[row].set(valid[row] | new)
+        kind = kind.at[row].set(jnp.where(new, program.in_kind[n], kind[row]))
+        uid = uid.at[row].set(jnp.where(new, target, uid[row]))
+        dest = dest.at[row].set(jnp.where(new, program.in_dest[n], dest[row]))
+        prio = prio.at[row].set(jnp.where(new, RECALL_PRIORITY, prio[row]))
+        rel = rel.at[row].set(jnp.where(new, t, rel[row]))
+    return os._replace(task_valid=valid, task_kind=kind, task_uid=uid, task_dest=dest, task_prio=prio,
+                       task_release=rel)
+
+
+def _slot_of(slot_uid, uid) -> jax.Array:
+    """Slot holding object id `uid` (-1 if none)."""
+    hit = (slot_uid == uid) & (uid >= 0)
+    return jnp.where(hit.any(), jnp.argmax(hit), -1)
+
+
+def _reachable(cfg: OracleConfig, arm, xy) -> jax.Array:
+    base = jnp.array([jnp.where(arm == 0, -ARM_X, ARM_X), ARM_Y])
+    return jnp.linalg.norm(xy - base) <= cfg.reach
+
+
+def _dispatch(cfg: OracleConfig, scene, os: OracleState, t, slot_uid, obj_pos, contain) -> tuple[OracleState, jax.Array]:
+    """Give each free arm its best feasible task. Returns (state, began bool[2])."""
+    dest_xy = jnp.asarray(facts.receptacle_boxes(scene)[0][:, :2])
+    began = jnp.zeros((2,), bool)
+    for arm in range(2):
+        free = os.arm_task[arm] < 0
+        slots = jax.vmap(lambda u: _slot_of(slot_uid, u))(os.task_uid)
+        xy = obj_pos[jnp.maximum(slots, 0), :2]
+        in_dest = contain[jnp.maximum(slots, 0)] == os.task_dest
+        ok = (os.task_valid & (os.task_status == PENDING) & (os.task_release <= t) & (slots >= 0) & ~in_dest
+              & jax.vmap(lambda p: _reachable(cfg, arm, p))(xy)
+              & jax.vmap(lambda d: _reachable(cfg, arm, dest_xy[d]))(os.task_dest))
+        score = os.task_prio * 100_000 - os.task_release * 10 - jnp.arange(NT)
+        best = jnp.argmax(jnp.where(ok, score, jnp.iinfo(jnp.int32).min))
+        go = free & ok.any()
+        os = os._replace(
+            task_status=os.task_status.at[best].set(jnp.where(go, ACTIVE, os.task_status[best])),
+            task_arm=os.task_arm.at[best].set(jnp.where(go, arm, os.task_arm[best])),
+            task_start=os.task_start.at[best].set(jnp.where(go, t, os.task_start[best])),
+            arm_task=os.arm_task.at[arm].set(jnp.where(go, best, os.arm_task[arm])),
+            arm_cmd=os.arm_cmd.at[arm].add(go.astype(jnp.int32)),
+            arm_start=os.arm_start.at[arm].set(jnp.where(go, t, os.arm_start[arm])))
+        began = began.at[arm].set(go)
+    return os, began
+
+
+def _commands(scene, os: OracleState, slot_uid) -> expert.Command:
+    targets = jnp.asarray(np.stack([expert.receptacle_target(scene, n) for n in language.RECEPTACLES]))
+    cmds = []
+    for arm in range(2):
+        row = jnp.maximum(os.arm_task[arm], 0)
+        slot = jnp.maximum(_slot_of(slot_uid, os.task_uid[row]), 0)
+        cmds.append(expert.command(slot, targets[os.task_dest[row]], cmd_id=os.arm_cmd[arm],
+                                   active=os.arm_task[arm] >= 0, verb=os.task_dest[row]))
+    return expert.stack_commands(*cmds)
+
+
+# ------------------------------------------------------------------ one tick
+
+class TickRecord(NamedTuple):
+    """What one tick produced: labels for every module and the world facts for the rollout log.
+
+    proprio and the camera frames are the observation the tick's action was chosen
+    from (before the physics step); world facts are read after it.
+    """
+    action: jax.Array          # f32[14]
+    proprio: jax.Array         # f32[14]
+    trigger: jax.Array         # bool[N] gate target per instruction slot
+    primitive: jax.Array       # i32[2]
+    collision: jax.Array       # bool   predicted along the intended motion
+    min_dist: jax.Array        # f32    arm-arm distance now
+    recall_target: jax.Array   # i32    object id of the open recall / relocate task, -1
+    arm_mode: jax.Array        # i32[2] MODES
+    arm_slot: jax.Array        # i32[2] slot the arm's task is about, -1
+    arm_dest: jax.Array        # i32[2] its destination, -1
+    event_valid: jax.Array     # bool[2] a place-and-release finished this tick
+    event_uid: jax.Array       # i32[2]
+    event_class: jax.Array     # i32[2]
+    event_dest: jax.Array      # i32[2]
+    slot_obj: jax.Array        # i32[S] object id in each slot, -1 empty
+    containment: jax.Array     # i32[S]
+    held_by: jax.Array         # i32[S]
+    arm_speed: jax.Array       # f32[2]
+    paused: jax.Array          # bool[2]
+    rgb: jax.Array | None = None    # u8[H,W,3] head camera (when the env renders)
+    depth: jax.Array | None = None  # f16[H,W]
+    seg: jax.Array | None = None    # i32[H,W] segmentation codes (sim_mjx.camera.seg_codes)
+
+
+def tick(env, cfg: OracleConfig, state, os: OracleState, program: streams.StreamProgram):
+    """One control tick of the oracle in a staged stream: stage, decide, act, label.
+
+    state: the env's State (one env); returns (state, os, TickRecord).
+    """
+    scene = env.scene
+    seen = state.obs, state.info.get("obj_id")
+    state = streams.stage(env, state, program)
+    t = state.info["t"]
+    data = state.pipeline_state
+    model = env.model_for(state.info)
+    slot_uid = jnp.where(state.info["slot_present"], state.info["slot_uid"], -1)
+    obj_pos = facts.object_positions(scene, data)
+    contain = facts.containment(scene, data, state.info["slot_present"])
+
+    os = _open_tasks(os, program, t, slot_uid)
+    os, began = _dispatch(cfg, scene, os, t, slot_uid, obj_pos, contain)
+    cmds = _commands(scene, os, slot_uid)
+    action, new_ex, info = expert.expert_step(scene, model, data, os.expert, cmds, cfg.expert)
+
+    # serialize: on a predicted collision the later-started busy arm holds still
+    _, collide = contacts.plan_distance(scene, model, data, info["plan"], scene.cfg)
+    busy = os.arm_task >= 0
+    later = jnp.where(os.arm_start[0] > os.arm_start[1], 0, 1)
+    hold = collide & busy.all()
+    paused = jnp.zeros((2,), bool).at[later].set(hold)
+    keep = lambda old, new: jnp.where(paused.reshape((2,) + (1,) * (old.ndim - 1)), old, new)  # noqa: E731
+    arms = jax.tree.map(keep, os.expert.arms, new_ex.arms)
+    new_ex = dataclasses.replace(new_ex, arms=arms)
+    held_action = jnp.concatenate([jnp.where(paused[0], os.last_action[:7], action[:7]),
+                                   jnp.where(paused[1], os.last_action[7:], action[7:])])
+    ev = info["event"]
+    ev_valid = ev["valid"] & ~paused
+
+    # completions -> history; a finished (or aborted) expert arm frees its task
+    rows = jnp.maximum(os.arm_task, 0)
+    status, end = os.task_status, os.task_end
+    h_uid, h_arm, h_cls, h_dest, h_tick, h_n = (os.hist_uid, os.hist_arm, os.hist_class, os.hist_dest,
+                                               os.hist_tick, os.hist_n)
+    ev_uid = jnp.stack([os.task_uid[rows[a]] for a in range(2)])
+    ev_slot = jax.vmap(lambda u: _slot_of(slot_uid, u))(ev_uid)
+    ev_class = jnp.where(ev_slot >= 0, state.info["slot_class"][jnp.maximum(ev_slot, 0)], -1)
+    ev_dest = jnp.stack([os.task_dest[rows[a]] for a in range(2)])
+    for a in range(2):
+        done = ev_valid[a] & busy[a]
+        status = status.at[rows[a]].set(jnp.where(done, DONE, status[rows[a]]))
+        end = end.at[rows[a]].set(jnp.where(done, t, end[rows[a]]))
+        k = jnp.minimum(h_n, HISTORY - 1)
+        h_uid = h_uid.at[k].set(jnp.where(done, ev_uid[a], h_uid[k]))
+        h_arm = h_arm.at[k].set(jnp.where(done, a, h_arm[k]))
+        h_cls = h_cls.at[k].set(jnp.where(done, ev_class[a], h_cls[k]))
+        h_dest = h_dest.at[k].set(jnp.where(done, ev_dest[a], h_dest[k]))
+        h_tick = h_tick.at[k].set(jnp.where(done, t, h_tick[k]))
+        h_n = h_n + done.astype(jnp.int32)
+    finished = busy & ~new_ex.arms.busy & ~paused
+    failed = finished & new_ex.arms.aborted
+    for a in range(2):
+        status = status.at[rows[a]].set(jnp.where(failed[a] & (status[rows[a]] == ACTIVE), FAILED, status[rows[a]]))
+    arm_task = jnp.where(finished, -1, os.arm_task)
+
+    os = os._replace(expert=new_ex, task_status=status, task_end=end, arm_task=arm_task,
+                     hist_uid=h_uid, hist_arm=h_arm, hist_class=h_cls, hist_dest=h_dest, hist_tick=h_tick,
+                     hist_n=jnp.minimum(h_n, HISTORY), paused=paused, last_action=held_action)
+    state = env.step(state, held_action)
+
+    # labels and facts of this tick
+    guard_rows = jnp.arange(streams.MAX_EVENTS)
+    open_guard = (os.task_valid[:streams.MAX_EVENTS] & (os.task_kind[:streams.MAX_EVENTS] == streams.GUARD)
+                  & (os.task_status[:streams.MAX_EVENTS] <= ACTIVE))
+    # which guard instruction opened each row: the best-priority matching guard, as in _open_tasks
+    spoken = program.in_valid & (program.in_tick <= t) & (program.in_kind == streams.GUARD)
+    trig = jnp.array([jnp.any(open_guard & jnp.array([_matches(program, n, e) for e in range(streams.MAX_EVENTS)])
+                              & (program.in_tick[n] <= program.ev_tick[guard_rows]))
+                      & spoken[n] for n in range(streams.MAX_INSTR)])
+    rec_rows = jnp.arange(streams.MAX_EVENTS, NT)
+    rec_open = os.task_valid[rec_rows] & (os.task_status[rec_rows] <= ACTIVE)
+    recall_target = jnp.where(rec_open.any(), os.task_uid[rec_rows][jnp.argmax(rec_open)], -1)
+    arm_rows = jnp.maximum(os.arm_task, 0)
+    has = os.arm_task >= 0
+    mode = jnp.where(began, 1, jnp.where(has & ~paused, 0, 2))
+    arm_slot = jnp.where(has, jax.vmap(lambda u: _slot_of(slot_uid, u))(os.task_uid[arm_rows]), -1)
+    d1 = state.pipeline_state
+    present = state.info["slot_present"]
+    rest_h = jnp.asarray(objects.class_table()["rest_half_height"])[state.info["slot_class"]]
+    proprio = state.obs["proprio"]
+    rec = TickRecord(
+        action=held_action, proprio=seen[0]["proprio"], trigger=trig, primitive=jnp.where(paused, 0, info["primitive"]),
+        collision=collide, min_dist=contacts.arm_distance(scene, model, d1), recall_target=recall_target,
+        arm_mode=mode, arm_slot=arm_slot, arm_dest=jnp.where(has, os.task_dest[arm_rows], -1),
+        event_valid=ev_valid & busy, event_uid=ev_uid, event_class=ev_class, event_dest=ev_dest,
+        slot_obj=jnp.where(present, state.info["slot_uid"], -1),
+        containment=facts.containment(scene, d1, present),
+        held_by=facts.held_by(scene, d1, present, rest_h, jnp.stack([proprio[6], proprio[13]])),
+        arm_speed=facts.arm_speed(scene, d1, os.prev_pinch), paused=paused,
+        rgb=seen[0].get("rgb"), depth=seen[0].get("depth"), seg=seen[1])
+    os = os._replace(prev_pinch=facts.pinch_points(scene, d1))
+    return state, os, rec
+
+
+def start(env, key: jax.Array):
+    """(env state, oracle state) at the start of an episode (one env)."""
+    state = env.reset(key)
+    return state, init(env.scene)
+
+
+def run(env, cfg: OracleConfig, state, os: OracleState, program: streams.StreamProgram, ticks: int):
+    """Advance one env by `ticks` ticks (a `lax.scan`). Returns (state, os, TickRecord [ticks])."""
+    def body(carry, _):
+        s, o = carry
+        s, o, r = tick(env, cfg, s, o, program)
+        return (s, o), r
+    (state, os), recs = jax.lax.scan(body, (state, os), None, length=ticks)
+    return state, os, recs
+
+
+def episode(env, cfg: OracleConfig, program: streams.StreamProgram, key: jax.Array, ticks: int):
+    """Run one staged episode for `ticks` ticks from reset. Returns (final state, final os, TickRecord [T])."""
+    state, os = start(env, key)
+    return run(env, cfg, state, os, program, ticks)
