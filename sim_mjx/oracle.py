@@ -201,13 +201,17 @@ def _dispatch(cfg: OracleConfig, scene, os: OracleState, t, slot_uid, obj_pos, c
 
 
 def _commands(scene, os: OracleState, slot_uid) -> expert.Command:
-    targets = jnp.asarray(np.stack([expert.receptacle_target(scene, n) for n in language.RECEPTACLES]))
+    """Each arm's expert command for its task: into the destination, long side along its diagonal."""
+    per_dest = [expert.receptacle_command(scene, 0, n) for n in language.RECEPTACLES]
+    targets = jnp.stack([c.target for c in per_dest])
+    axes = jnp.stack([c.target_axis for c in per_dest])
     cmds = []
     for arm in range(2):
         row = jnp.maximum(os.arm_task[arm], 0)
         slot = jnp.maximum(_slot_of(slot_uid, os.task_uid[row]), 0)
-        cmds.append(expert.command(slot, targets[os.task_dest[row]], cmd_id=os.arm_cmd[arm],
-                                   active=os.arm_task[arm] >= 0, verb=os.task_dest[row]))
+        dest = os.task_dest[row]
+        cmds.append(expert.command(slot, targets[dest], cmd_id=os.arm_cmd[arm], active=os.arm_task[arm] >= 0,
+                                   verb=dest, target_axis=axes[dest]))
     return expert.stack_commands(*cmds)
 
 
