@@ -1,0 +1,141 @@
+"""Train-step throughput: steps/s, samples/s and MFU of the jitted, sharded train step per preset.
+
+The step is the one `arms train` runs (train/step.py: loss, grads, AdamW, NaN
+guard, donated state) on one device batch in the loader's format (synthetic
+values, so no dataset and no loader in the timing; `python -m eval.bench data`
+measures the loader). Timing is wall-clock over `--steps` steps after a warm-up
+step, blocking on the last step's outputs (async dispatch would otherwise hide
+device work). FLOPs per step come from XLA's cost analysis of the compiled
+step; MFU = FLOPs/s / peak, with the peak bf16 dense FLOP/s of the card
+(`--peak-tflops` to override; none on CPU).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+HELP = "train steps/s, samples/s and MFU of the sharded train step per preset (synthetic batch)"
+
+# Dense bf16 peak FLOP/s by device kind (substring match), from the vendors' data sheets.
+PEAK_TFLOPS = {"H100": 989.4, "H200": 989.4, "A100": 312.0}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--presets", default="tiny",
+                   help="comma list of presets (tiny, small, base, pi05), each optionally NAME:BATCH")
+    p.add_argument("--batch-size", type=int, default=None, help="samples per step (default: the train preset's)")
+    p.add_argument("--steps", type=int, default=10, help="timed steps")
+    p.add_argument("--repeats", type=int, default=3, help="timed repeats (the best is reported)")
+    p.add_argument("--fsdp", type=int, default=1, help="size of the mesh's fsdp axis")
+    p.add_argument("--remat", action="store_true", help="rematerialise layers (model.remat) to save memory")
+    p.add_argument("--peak-tflops", type=float, default=None, help="peak FLOP/s of the device (TFLOP/s)")
+    p.add_argument("--out", default="bench_out", help="where train.md / train.jsonl go")
+
+
+def synthetic_batch(cfg, batch_size: int, seed: int = 0) -> tuple[dict, dict]:
+    """(batch, vocab): numpy arrays shaped like train.data.Loader's for `cfg` (a RunConfig)."""
+    import numpy as np
+    from models import tokenizer as tok
+    rng = np.random.default_rng(seed)
+    d, m = cfg.data, cfg.model
+    Bn, F, I, L, K, H, G = (batch_size, d.frames, d.max_instructions, d.instr_len, d.history,
+                            max(d.horizon, m.action_horizon), 3)
+    S = m.image_size
+    ids, mask = tok.encode_batch(["whenever a fruit appears, stow it in the bin"] * (Bn * I), L)
+    batch = {
+        "rgb": rng.integers(0, 256, (Bn, F, S, S, 3), dtype=np.uint8), "frame_mask": np.ones((Bn, F), bool),
+        "proprio": rng.normal(0, 0.5, (Bn, 14)).astype(np.float32),
+        "instr_ids": ids.reshape(Bn, I, L), "instr_mask": mask.reshape(Bn, I, L),
+        "instr_valid": np.ones((Bn, I), bool), "instr_kind": np.tile(np.arange(I) % 3, (Bn, 1)).astype(np.int32),
+        "instr_guard": np.tile(np.arange(I) % G, (Bn, 1)).astype(np.int32), "instr_age": np.zeros((Bn, I), np.int32),
+        "action": rng.normal(0, 0.5, (Bn, H, 14)).astype(np.float32), "action_mask": np.ones((Bn, H), bool),
+        "labels": {"trigger": rng.random((Bn, G)) < 0.2,
+                   "primitive": rng.integers(0, 8, (Bn, 2)).astype(np.int32),
+                   "collision": rng.random(Bn) < 0.1,
+                   "recall_target": np.full((Bn,), 10, np.int32),
+                   "arm_mode": rng.integers(0, 3, (Bn, 2)).astype(np.int32)},
+        "tick": np.full((Bn,), 500, np.int32), "stream": np.zeros((Bn,), np.int32), "valid": np.ones((Bn,), bool),
+        "hist_verb": rng.integers(0, 3, (Bn, K)).astype(np.int32),
+        "hist_arm": rng.integers(0, 2, (Bn, K)).astype(np.int32),
+        "hist_obj_id": (10 + np.arange(K, dtype=np.int32))[None].repeat(Bn, 0),
+        "hist_obj_class": rng.integers(0, 3, (Bn, K)).astype(np.int32),
+        "hist_tick": np.sort(rng.integers(0, 500, (Bn, K)), 1).astype(np.int32),
+        "hist_valid": np.ones((Bn, K), bool)}
+    vocab = {"verb": {"pick": 0, "place": 1, "stow": 2}, "obj_class": {"banana": 0, "carrot": 1, "cup": 2}}
+    return batch, vocab
+
+
+def _flops(compiled) -> float:
+    cost = compiled.cost_analysis()
+    if isinstance(cost, (list, tuple)):
+        cost = cost[0] if cost else {}
+    return float((cost or {}).get("flops", float("nan")))
+
+
+def bench_preset(name: str, args, batch_size=None) -> dict:
+    import jax
+    import numpy as np
+
+    from arms_jax import config
+    from arms_jax.plumbing import mesh as mesh_lib
+    from models import arms_model
+    from models.counts import count_params
+    from train import batch as B
+    from train import normalize, optim
+    from train import step as step_lib
+
+    cfg = config.preset(name)
+    bs = batch_size or args.batch_size or cfg.train.batch_size
+    cfg = config.override(cfg, {"train.batch_size": bs, "train.grad_accum": 1, "train.fsdp": args.fsdp,
+                                "model.remat": bool(args.remat)})
+    batch, vocab = synthetic_batch(cfg, bs)
+    tables = B.make_tables(vocab, cfg.data.history, cfg.policy)
+    mesh = mesh_lib.make_mesh(args.fsdp)
+    opt = optim.make_optimizer(cfg.train)
+    fresh = lambda: step_lib.init_state(arms_model.init(jax.random.PRNGKey(0), cfg.model), opt)  # noqa: E731
+    shape = jax.eval_shape(fresh)
+    steps = step_lib.make_steps(cfg.model, cfg.train, tables, mesh, shape)
+    state = jax.jit(fresh, out_shardings=step_lib.state_shardings(shape, mesh))()
+    stats = {k: normalize.NormStats(*(np.full(14, v, np.float32) for v in (0.0, 1.0, -1.0, 1.0)))
+             for k in B.NORM_KEYS}
+    norm, dev_batch = step_lib.put_norm(stats, mesh), step_lib.put_batch(batch, mesh)
+
+    t0 = time.perf_counter()
+    compiled = steps.train.lower(state, dev_batch, norm).compile()
+    compile_s = time.perf_counter() - t0
+    flops = _flops(compiled)
+    state, m = steps.train(state, dev_batch, norm)  # warm-up
+    jax.block_until_ready(m)
+    best = float("inf")
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        for _ in range(args.steps):
+            state, m = steps.train(state, dev_batch, norm)
+        jax.block_until_ready((state.params, m))
+        best = min(best, (time.perf_counter() - t0) / args.steps)
+    dev = jax.devices()[0]
+    kind = getattr(dev, "device_kind", dev.platform)
+    peak = args.peak_tflops or next((v for k, v in PEAK_TFLOPS.items() if k in kind), None)
+    peak_total = peak * 1e12 * jax.device_count() if peak and dev.platform != "cpu" else None
+    achieved = flops / best
+    return {"preset": name, "params_M": count_params(cfg.model)["total"] / 1e6, "batch": bs,
+            "dtype": cfg.model.dtype, "devices": f"{jax.device_count()}x {kind}", "compile_s": compile_s,
+            "steps_per_s": 1.0 / best, "samples_per_s": bs / best, "step_ms": best * 1e3,
+            "TFLOP_per_step": flops / 1e12, "TFLOP_per_s": achieved / 1e12,
+            "MFU": (achieved / peak_total) if peak_total else "n/a",
+            "loss_finite": bool(np.isfinite(float(m["total"])))}
+
+
+def run(args: argparse.Namespace) -> int:
+    from arms_jax.plumbing import compile_cache
+
+    from eval.bench.common import write_results
+    compile_cache.enable()
+    rows = []
+    for item in (p.strip() for p in args.presets.split(",") if p.strip()):
+        name, _, bs = item.partition(":")
+        rows.append(bench_preset(name, args, int(bs) if bs else None))
+        print(rows[-1], flush=True)
+    write_results(args.out, "train", rows,
+                  header=f"python -m eval.bench train --presets {args.presets} --steps {args.steps}\n")
+    return 0

@@ -1,0 +1,135 @@
+"""The sharded train step: 8 forced host devices (data x fsdp) match 1 device, non-finite steps are
+skipped, the state is donated, nothing syncs with the host, and the fsdp sharding rule."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.sharding import PartitionSpec as P
+
+from arms_jax.plumbing import mesh as mesh_lib
+from tests.train_fixtures import make_dataset, tiny_cfg
+from train import batch as B
+from train import optim
+from train import step as step_lib
+from train.data import Loader
+from train.loop import dataset_stats
+from train import dataset as ds
+from models import arms_model
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# Runs `steps` train steps on each mesh and prints the per-step losses as JSON.
+_MULTI = """
+import json, sys
+sys.path.insert(0, {root!r})
+from arms_jax.plumbing import compile_cache; compile_cache.enable({cache!r})
+import jax
+from tests.test_train_step import run_steps
+assert jax.device_count() == 8, jax.devices()
+out = {{"one": run_steps({data!r}, jax.devices()[:1], 1, 8),
+        "eight": run_steps({data!r}, jax.devices(), 2, 8)}}
+print("RESULT" + json.dumps(out))
+"""
+
+
+def setup(data, devices, fsdp, batch, min_bytes=step_lib.FSDP_MIN_BYTES):
+    """(steps, state, norm, batches) for a tiny config on `devices` with an fsdp axis of `fsdp`."""
+    cfg = tiny_cfg(**{"train.batch_size": str(batch), "train.warmup_steps": "1", "train.context_dropout": "0.5"})
+    mesh = mesh_lib.make_mesh(fsdp, devices)
+    with Loader(data, cfg.data, batch_size=batch, seed=3) as loader:
+        batches = [next(loader) for _ in range(3)]
+        tables = B.make_tables(loader.vocab, cfg.data.history, cfg.policy)
+    opt = optim.make_optimizer(cfg.train)
+    state = step_lib.init_state(arms_model.init(jax.random.PRNGKey(0), cfg.model), opt)
+    steps = step_lib.make_steps(cfg.model, cfg.train, tables, mesh, state, min_bytes=min_bytes)
+    state = step_lib.shard_state(state, mesh, min_bytes)
+    norm = step_lib.put_norm(dataset_stats(data, ds.load_index(data), 1000), mesh)
+    return steps, state, norm, batches
+
+
+def run_steps(data, devices, fsdp, batch):
+    """Per-step total losses and the final params' sum of squares (fsdp applied to every array)."""
+    steps, state, norm, batches = setup(data, devices, fsdp, batch, min_bytes=0)
+    losses = []
+    for b in batches:
+        state, m = steps.train(state, step_lib.put_batch(b, steps.mesh), norm)
+        losses.append(float(m["total"]))
+    if fsdp > 1:  # the big-axis rule really sharded something
+        specs = [x.sharding.spec for x in jax.tree.leaves(state.params)]
+        assert any("fsdp" in s for s in specs), specs
+    sq = float(sum(jnp.sum(jnp.square(x)) for x in jax.tree.leaves(state.params)))
+    return {"losses": losses, "param_sq": sq}
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return make_dataset(tmp_path_factory.mktemp("step_data"))
+
+
+@pytest.fixture(scope="module")
+def one(data):
+    return setup(data, jax.devices()[:1], 1, 4)
+
+
+def test_eight_devices_match_one(data):
+    """Tolerance: per-step losses within rtol 1e-5, final sum of squared params within rtol 1e-6
+    (only the order of the float32 reductions differs between the meshes; measured: ~1e-7)."""
+    from jax import config as jcfg
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
+    script = _MULTI.format(root=ROOT, cache=jcfg.jax_compilation_cache_dir, data=str(data))
+    out = subprocess.run([sys.executable, "-c", script], env=env, cwd=ROOT, capture_output=True, text=True,
+                         timeout=1200)
+    assert out.returncode == 0, out.stderr[-3000:]
+    res = json.loads(out.stdout.split("RESULT", 1)[1])
+    a, b = res["one"], res["eight"]
+    assert len(a["losses"]) == 3 and all(np.isfinite(a["losses"]))
+    assert a["losses"][0] != a["losses"][2]  # training moved
+    np.testing.assert_allclose(b["losses"], a["losses"], rtol=1e-5)
+    np.testing.assert_allclose(b["param_sq"], a["param_sq"], rtol=1e-6)
+
+
+def test_nonfinite_step_is_skipped_and_counted(one):
+    steps, state, norm, batches = one
+    state = jax.tree.map(jnp.copy, state)  # the fixture's state must survive donation
+    before = jax.device_get(state.params)
+    bad = dict(batches[0], proprio=np.full_like(batches[0]["proprio"], np.inf))
+    state, m = steps.train(state, step_lib.put_batch(bad, steps.mesh), norm)
+    assert not bool(m["finite"]) and int(m["skipped"]) == 1 and int(m["bad_streak"]) == 1
+    assert int(m["bad_since"]) == 0 and int(state.opt_state.step) == 0
+    for x, y in zip(jax.tree.leaves(before), jax.tree.leaves(jax.device_get(state.params))):
+        np.testing.assert_array_equal(x, y)
+    state, m = steps.train(state, step_lib.put_batch(batches[1], steps.mesh), norm)
+    assert bool(m["finite"]) and int(m["bad_streak"]) == 0 and int(m["skipped"]) == 1
+    assert int(state.opt_state.step) == 1 and int(state.step) == 2
+    moved = [not np.array_equal(x, y) for x, y in zip(jax.tree.leaves(before), jax.tree.leaves(state.params))]
+    assert sum(moved) > len(moved) // 2
+
+
+def test_state_is_donated_and_the_step_never_touches_the_host(one):
+    steps, state, norm, batches = one
+    state = jax.tree.map(jnp.copy, state)
+    dev_batch = step_lib.put_batch(batches[0], steps.mesh)
+    steps.train(jax.tree.map(jnp.copy, state), dev_batch, norm)  # warm: compile outside the guard
+    old_leaf = jax.tree.leaves(state.params)[0]
+    with jax.transfer_guard("disallow"):
+        new_state, m = steps.train(state, dev_batch, norm)
+    assert old_leaf.is_deleted()
+    assert np.isfinite(float(m["total"]))
+
+
+def test_fsdp_rule_shards_big_arrays_on_their_largest_divisible_axis():
+    big = 4 * 2 ** 20
+    assert step_lib.fsdp_spec((1024, 2048), 4, 2) == P(None, "fsdp")     # 8 MiB: largest axis
+    assert step_lib.fsdp_spec((2048, 1023), 4, 2) == P("fsdp")           # 1023 is odd: axis 0 is largest
+    assert step_lib.fsdp_spec((1025, 1023), 4, 2) == P()                  # nothing divisible
+    assert step_lib.fsdp_spec((512, 512), 4, 2) == P()                    # 1 MiB: replicated
+    assert step_lib.fsdp_spec((1024, 2048), 4, 1) == P()                  # no fsdp axis
+    assert step_lib.fsdp_spec((3, 1024, 1024), 4, 3) == P("fsdp")        # only axis 0 divides by 3
+    assert step_lib.fsdp_spec((big,), 1, 4, min_bytes=big) == P("fsdp")

@@ -1,0 +1,284 @@
+"""A training run: data, normalisation, the sharded step, metrics, validation, checkpoints, resume.
+
+    result = train(cfg, data_dir, run_dir)                  # fresh run
+    result = train(cfg, data_dir, run_dir, resume=True)     # continue from the latest checkpoint
+
+Run directory::
+
+    RUN/config.json       resolved run config
+    RUN/norm_stats.json   quantile statistics of action / proprio (also inside every checkpoint)
+    RUN/metrics.jsonl     {"split": "train", "step", loss terms, lr, grad_norm, steps_per_s, ...}
+                          every train.log_every steps; {"split": "val", ...} every train.eval_every
+    RUN/checkpoints/      arms_jax.checkpoint: params, optimizer state, counters, rng, config,
+                          norm stats, dataset fingerprint; every train.checkpoint_every steps and at the end
+
+Exact resume. Micro-batch k's data and PRNG key are pure functions of
+(train.seed, k): the loader is restarted with a seed derived from the segment
+index at every checkpoint_every boundary and, on resume, fast-forwarded to the
+position inside the segment; the step's key is fold_in(seed key, k). So
+"N steps, resume, N more" gives the same parameters bit for bit as 2N in one
+go (same configs, same device setup).
+
+Non-finite loss: the step is skipped (params unchanged, counted in
+`skipped`); `train.nan_patience` in a row stop the run with a
+NonFiniteLossError naming the steps and the last good checkpoint.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+import warnings
+from pathlib import Path
+from typing import Any, Callable, Optional
+
+import jax
+import numpy as np
+
+from arms_jax import checkpoint
+from arms_jax import config as config_lib
+from arms_jax.plumbing import mesh as mesh_lib
+from arms_jax.plumbing.errors import ArmsError, CheckpointError, ConfigError, DataError
+from arms_jax.plumbing.metrics_log import JsonlWriter, read_jsonl
+from arms_jax.plumbing.progress import bar
+from arms_jax.plumbing.rundir import atomic_write_json, atomic_write_text
+from models import arms_model
+from train import batch as B
+from train import dataset as ds
+from train import mcap_io, normalize, optim
+from train import step as step_lib
+from train.data import Loader
+
+CKPT_DIR = "checkpoints"
+METRICS = "metrics.jsonl"
+# Fields that may change between a run and its resumption (they do not change what a step computes).
+RESUMABLE_CHANGES = ("train.steps", "train.eval_every", "train.eval_batches", "train.log_every",
+                     "train.checkpoint_every", "train.keep_checkpoints", "train.nan_patience",
+                     "data.workers", "data.worker_kind", "data.prefetch")
+
+
+class NonFiniteLossError(ArmsError):
+    """The loss was NaN/Inf for train.nan_patience steps in a row."""
+
+
+@dataclasses.dataclass
+class RunResult:
+    """What a finished (or stopped) run leaves: step reached, final state, where things are."""
+    step: int
+    state: step_lib.TrainState
+    skipped: int
+    run_dir: Path
+    checkpoint: Optional[Path]
+    last_val: Optional[dict]
+
+
+# ----------------------------------------------------------------------------- pieces
+
+def dataset_stats(data_dir: str | Path, index: dict, capacity: int) -> dict[str, normalize.NormStats]:
+    """Quantile/moment statistics of every tick's action and proprio in the train split."""
+    data_dir = Path(data_dir)
+
+    def rows():
+        for e in ds.select(index, "train"):
+            sh = mcap_io.read_shard(data_dir / e["file"])
+            yield {"action": sh.action, "proprio": sh.proprio}
+    return normalize.compute_stats(rows(), B.NORM_KEYS, capacity=capacity)
+
+
+def segment_seed(seed: int, segment: int) -> int:
+    """Loader seed of one checkpoint segment (independent streams per segment)."""
+    return int(np.random.SeedSequence([int(seed), int(segment)]).generate_state(1)[0])
+
+
+def _config_changes(old: config_lib.RunConfig, new: config_lib.RunConfig) -> list[str]:
+    lines = checkpoint.config_diff(config_lib.to_dict(old), config_lib.to_dict(new))
+    return [ln for ln in lines if ln.split(":", 1)[0] not in RESUMABLE_CHANGES]
+
+
+def _truncate_metrics(path: Path, step: int) -> None:
+    """Drop records past `step` (written by a run killed after its last checkpoint)."""
+    if path.exists():
+        keep = [r for r in read_jsonl(path) if r.get("step", 0) <= step]
+        atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in keep))
+
+
+class _TrainBatches:
+    """Micro-batch k of the run, for k = start, start + 1, ... (see the module docstring)."""
+
+    def __init__(self, data_dir: Path, cfg: config_lib.RunConfig, micro_batch: int, segment_len: int, start: int):
+        self.data_dir, self.cfg, self.mb, self.seg_len = data_dir, cfg, micro_batch, segment_len
+        self.k, self.loader = start, None
+
+    def _open(self, segment: int) -> Loader:
+        if self.loader is not None:
+            self.loader.close()
+        return Loader(self.data_dir, self.cfg.data, batch_size=self.mb, split="train",
+                      seed=segment_seed(self.cfg.train.seed, segment))
+
+    def next(self) -> dict:
+        seg, pos = divmod(self.k, self.seg_len)
+        if self.loader is None or pos == 0:
+            self.loader = self._open(seg)
+            for _ in range(pos):  # resuming mid-segment: replay its first batches
+                next(self.loader)
+        self.k += 1
+        return next(self.loader)
+
+    def close(self) -> None:
+        if self.loader is not None:
+            self.loader.close()
+
+
+def validate_params(steps: step_lib.Steps, params: Any, data_dir: Path, cfg: config_lib.RunConfig,
+                    micro_batch: int, norm: dict) -> Optional[dict]:
+    """Mean metrics over up to train.eval_batches batches of the val split (None if it is empty)."""
+    try:
+        loader = Loader(data_dir, cfg.data, batch_size=micro_batch, split="val", epochs=1, shuffle=False)
+    except DataError:
+        return None
+    key = jax.random.PRNGKey(cfg.train.seed + 1)  # the same flow noise every pass: comparable curves
+    sums: dict[str, float] = {}
+    with loader:
+        for i, batch in enumerate(loader):
+            if i >= cfg.train.eval_batches:
+                break
+            out = jax.device_get(steps.evaluate(params, step_lib.put_batch(batch, steps.mesh), norm, key))
+            for k, v in out.items():
+                sums[k] = sums.get(k, 0.0) + float(v)
+    n = sums.pop("samples", 0.0)
+    return {k: v / n for k, v in sums.items()} if n else None
+
+
+# ----------------------------------------------------------------------------- the run
+
+def train(cfg: config_lib.RunConfig, data_dir: str | Path, run_dir: str | Path, *, resume: bool = False,
+          stop_at: Optional[int] = None, batch_hook: Optional[Callable[[int, dict], dict]] = None,
+          devices: Optional[list] = None, progress: Optional[bool] = None) -> RunResult:
+    """Train `cfg` on the dataset in `data_dir`, writing into `run_dir`.
+
+    resume: continue from the latest checkpoint of run_dir (its config must match, except
+    RESUMABLE_CHANGES). stop_at: stop (with a checkpoint) after this many steps, as an
+    interrupted run would. batch_hook(micro_step, batch) -> batch: a test hook to alter
+    host batches (e.g. poison one). devices: mesh devices (default all).
+    """
+    config_lib.validate(cfg)
+    data_dir, run_dir = Path(data_dir), Path(run_dir)
+    tcfg, mcfg = cfg.train, cfg.model
+    ckpt_dir = run_dir / CKPT_DIR
+    have = checkpoint.latest(ckpt_dir)
+    if resume and have is None:
+        raise CheckpointError(f"{ckpt_dir}: --resume given but there is no checkpoint to resume from")
+    if not resume and have is not None:
+        raise CheckpointError(f"{ckpt_dir}: run already has a checkpoint at step {have}; pass --resume to "
+                              f"continue it or choose another output directory")
+    if resume and (run_dir / "config.json").exists():
+        changed = _config_changes(config_lib.load(run_dir / "config.json"), cfg)
+        if changed:
+            raise ConfigError(f"{run_dir}: cannot resume with a different config:\n  " + "\n  ".join(changed))
+    run_dir.mkdir(parents=True, exist_ok=True)
+    config_lib.save(cfg, run_dir / "config.json")
+
+    index = ds.load_index(data_dir)
+    k_acc = tcfg.grad_accum
+    micro_batch = tcfg.batch_size // k_acc
+    mesh = mesh_lib.make_mesh(tcfg.fsdp, devices)
+    mesh_lib.check_batch(micro_batch, mesh, "train.batch_size / train.grad_accum")
+    probe = Loader(data_dir, cfg.data, batch_size=micro_batch, split="train")
+    B.check_shapes(probe.spec(), mcfg)
+    tables = B.make_tables(probe.vocab, cfg.data.history, cfg.policy)
+    probe.close()
+
+    opt = optim.make_optimizer(tcfg)
+    fresh = lambda: step_lib.init_state(arms_model.init(jax.random.PRNGKey(tcfg.seed), mcfg), opt)  # noqa: E731
+    shape = jax.eval_shape(fresh)
+    shardings = step_lib.state_shardings(shape, mesh)
+    steps = step_lib.make_steps(mcfg, tcfg, tables, mesh, shape)
+    last_ckpt: Optional[Path] = None
+    if resume:
+        like = jax.tree.map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), shape, shardings)
+        ck = checkpoint.restore(ckpt_dir, like={"state": like}, fingerprint=index["fingerprint"])
+        state, last_ckpt = ck.trees["state"], ck.path
+        stats = normalize.stats_from_json(ck.norm_stats)
+        _truncate_metrics(run_dir / METRICS, ck.step)
+    else:
+        state = jax.jit(fresh, out_shardings=shardings)()
+        stats = dataset_stats(data_dir, index, cfg.data.norm_reservoir)
+    stats_json = normalize.stats_to_json(stats)
+    atomic_write_json(run_dir / "norm_stats.json", stats_json)
+    norm = step_lib.put_norm(stats, mesh)
+
+    start = int(state.step) // k_acc
+    end = tcfg.steps if stop_at is None else min(tcfg.steps, int(stop_at))
+    batches = _TrainBatches(data_dir, cfg, micro_batch, tcfg.checkpoint_every * k_acc, int(state.step))
+
+    def save(step: int) -> Path:
+        return checkpoint.save(ckpt_dir, step, {"state": state, "rng": jax.random.PRNGKey(tcfg.seed)},
+                               config=config_lib.to_dict(cfg), norm_stats=stats_json,
+                               fingerprint=index["fingerprint"], keep=tcfg.keep_checkpoints)
+
+    log = JsonlWriter(run_dir / METRICS)
+    pbar = bar(total=tcfg.steps, initial=start, desc="train", unit="step",
+               disable=None if progress is None else not progress)
+    window: dict[str, float] = {}
+    n_window, t_window = 0, time.perf_counter()
+    last_val, skipped = None, 0
+
+    def absorb(step: int, metrics: Any) -> None:
+        """Host side of one finished update (metrics read one step late, so the device stays busy)."""
+        nonlocal n_window, t_window, skipped
+        m = jax.device_get(metrics)
+        skipped = int(m["skipped"])
+        if int(m["bad_streak"]) >= tcfg.nan_patience:
+            first = int(m["bad_since"]) // k_acc + 1
+            where = str(last_ckpt) if last_ckpt else "none (no checkpoint saved yet)"
+            raise NonFiniteLossError(f"loss was NaN/Inf for {tcfg.nan_patience} steps in a row (steps {first}"
+                                     f"..{step}); stopping at step {step}. Last good checkpoint: {where}")
+        for k, v in m.items():
+            if k not in ("finite", "applied", "bad_streak", "bad_since", "skipped") and bool(m["finite"]):
+                window[k] = window.get(k, 0.0) + float(v)
+        n_window += int(bool(m["finite"]))
+        pbar.update(1)
+        if bool(m["finite"]):
+            pbar.set_postfix(loss=f"{float(m['total']):.4f}", refresh=False)
+        if step % tcfg.log_every == 0 or step == end:
+            dt = time.perf_counter() - t_window
+            rec = {k: v / max(n_window, 1) for k, v in window.items()}
+            rec.update(split="train", step=step, skipped=skipped, steps_per_s=tcfg.log_every / max(dt, 1e-9),
+                       samples_per_s=tcfg.log_every * tcfg.batch_size / max(dt, 1e-9))
+            log.write(rec)
+            window.clear()
+            n_window, t_window = 0, time.perf_counter()
+
+    pending = None
+    try:
+        for u in range(start + 1, end + 1):
+            for _ in range(k_acc):
+                batch = batches.next()
+                if batch_hook is not None:
+                    batch = batch_hook(batches.k - 1, batch)
+                state, metrics = steps.train(state, step_lib.put_batch(batch, mesh), norm)
+            if pending is not None:
+                absorb(*pending)
+            pending = (u, metrics)
+            boundary = u % tcfg.checkpoint_every == 0 or u % tcfg.eval_every == 0 or u == end
+            if boundary:
+                absorb(*pending)
+                pending = None
+            if u % tcfg.eval_every == 0 or u == end:
+                val = validate_params(steps, optim.ema_params(state.opt_state, state.params), data_dir, cfg,
+                                      micro_batch, norm)
+                if val is not None:
+                    last_val = val
+                    log.write(dict(val, split="val", step=u))
+            if u % tcfg.checkpoint_every == 0 or u == end:
+                last_ckpt = save(u)
+        if pending is not None:
+            absorb(*pending)
+    finally:
+        batches.close()
+        pbar.close()
+        log.close()
+    if start >= end and last_ckpt is None:
+        warnings.warn(f"{run_dir}: nothing to do (at step {start}, asked for {end})", RuntimeWarning)
+    return RunResult(step=max(start, end), state=state, skipped=skipped, run_dir=run_dir,
+                     checkpoint=last_ckpt, last_val=last_val)

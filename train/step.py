@@ -1,0 +1,147 @@
+"""The jitted, sharded train step (and the matching evaluation step).
+
+    mesh = mesh_lib.make_mesh(train_cfg.fsdp)
+    step = make_train_step(model_cfg, train_cfg, tables, mesh, params_shape)
+    state = init_state(params, opt, mesh)
+    state, metrics = step.train(state, put_batch(batch, mesh), norm)   # norm: replicated NormStats
+
+One function over a `jax.sharding.Mesh` with axes ('data', 'fsdp'): the batch's
+leading axis is split over every device; parameters (and their optimizer
+moments and EMA) of at least `FSDP_MIN_BYTES` are split over 'fsdp' on their
+largest axis divisible by its size (openpi's rule), everything else is
+replicated. XLA inserts the collectives, so the same code runs on one CPU
+device, on 8 forced host devices and on GPUs. The state is donated
+(`donate_argnums`), and nothing inside talks to the host.
+
+A step whose loss or gradient norm is not finite leaves params and optimizer
+state unchanged and counts itself in `skipped`; `bad_streak` counts such steps
+in a row and `bad_since` is the step that began the streak, so the loop can
+stop after `train.nan_patience` of them reading only a few scalars.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from arms_jax.plumbing import mesh as mesh_lib
+from models.config import ModelConfig
+from train import batch as B
+from train import loss as loss_lib
+from train import optim
+
+FSDP_MIN_BYTES = 4 * 2 ** 20
+
+
+class TrainState(NamedTuple):
+    """Everything the step updates. step: int32 [] micro-steps done (the optimizer counts updates);
+    skipped, bad_streak, bad_since: int32 [] (see module docstring)."""
+    params: Any
+    opt_state: optim.OptState
+    step: jax.Array
+    skipped: jax.Array
+    bad_streak: jax.Array
+    bad_since: jax.Array
+
+
+def fsdp_spec(shape: tuple[int, ...], itemsize: int, fsdp: int, min_bytes: int = FSDP_MIN_BYTES) -> P:
+    """PartitionSpec of one array: its largest axis divisible by `fsdp` on 'fsdp' if the array is
+    at least `min_bytes` (and fsdp > 1); replicated otherwise."""
+    if fsdp <= 1 or not shape or int(np.prod(shape)) * itemsize < min_bytes:
+        return P()
+    for axis in sorted(range(len(shape)), key=lambda a: -shape[a]):
+        if shape[axis] % fsdp == 0:
+            return P(*([None] * axis + ["fsdp"]))
+    return P()
+
+
+def state_shardings(state_shape: Any, mesh: Mesh, min_bytes: int = FSDP_MIN_BYTES) -> Any:
+    """NamedShardings shaped like a TrainState (of arrays or ShapeDtypeStructs)."""
+    fsdp = mesh.shape["fsdp"]
+
+    def one(x):
+        return NamedSharding(mesh, fsdp_spec(tuple(x.shape), np.dtype(x.dtype).itemsize, fsdp, min_bytes))
+    return jax.tree.map(one, state_shape)
+
+
+def init_state(params: Any, opt: optim.Optimizer) -> TrainState:
+    """A fresh TrainState (unsharded; `shard_state` places it)."""
+    z = lambda: jnp.zeros((), jnp.int32)  # noqa: E731  (distinct buffers: the state is donated leaf by leaf)
+    return TrainState(params=params, opt_state=opt.init(params), step=z(), skipped=z(), bad_streak=z(),
+                      bad_since=jnp.full((), -1, jnp.int32))
+
+
+def shard_state(state: TrainState, mesh: Mesh, min_bytes: int = FSDP_MIN_BYTES) -> TrainState:
+    """Place a TrainState on the mesh (fsdp rule for big arrays)."""
+    return jax.device_put(state, state_shardings(state, mesh, min_bytes))
+
+
+def put_batch(batch: dict, mesh: Mesh) -> dict:
+    """Host batch (numpy, leading axis B) -> device arrays split over the mesh on the batch axis."""
+    sharding = mesh_lib.data_sharding(mesh)
+    n = batch["valid"].shape[0]
+    mesh_lib.check_batch(n, mesh, "train.batch_size (per micro-batch)")
+    return jax.device_put(batch, sharding)
+
+
+def put_norm(norm: dict, mesh: Mesh) -> dict:
+    """NormStats (numpy) -> replicated float32 device arrays."""
+    rep = mesh_lib.replicated(mesh)
+    return {k: jax.device_put(jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), v), rep) for k, v in norm.items()}
+
+
+def _select(ok: jax.Array, new: Any, old: Any) -> Any:
+    return jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)
+
+
+@dataclasses.dataclass(frozen=True)
+class Steps:
+    """The compiled functions: train(state, batch, norm) -> (state, metrics);
+    evaluate(params, batch, norm, key) -> metrics (sums weighted by valid samples, for averaging)."""
+    train: Callable
+    evaluate: Callable
+    mesh: Mesh
+
+
+def make_steps(mcfg: ModelConfig, tcfg: Any, tables: B.Tables, mesh: Mesh, state_shape: TrainState,
+               min_bytes: int = FSDP_MIN_BYTES) -> Steps:
+    """Jit the train and eval steps for these configs on `mesh` (state_shape: a TrainState of
+    arrays or ShapeDtypeStructs, for the shardings)."""
+    opt = optim.make_optimizer(tcfg)
+    weights = loss_lib.weights_of(tcfg)
+    base_key = jax.random.PRNGKey(tcfg.seed)
+    s_shard = state_shardings(state_shape, mesh, min_bytes)
+    d_shard, rep = mesh_lib.data_sharding(mesh), mesh_lib.replicated(mesh)
+
+    def train(state: TrainState, batch: dict, norm: dict) -> tuple[TrainState, dict]:
+        # The key of micro-step k is a pure function of (seed, k): resuming replays it exactly.
+        key = jax.random.fold_in(base_key, state.step)
+        grad_fn = jax.value_and_grad(loss_lib.batch_loss, has_aux=True)
+        (loss, metrics), grads = grad_fn(state.params, mcfg, tables, weights, key, batch, norm,
+                                         tcfg.context_dropout)
+        params, opt_state, stats = opt.update(grads, state.opt_state, state.params)
+        ok = jnp.isfinite(loss) & jnp.isfinite(stats["grad_norm"])
+        params, opt_state = _select(ok, (params, opt_state), (state.params, state.opt_state))
+        streak = jnp.where(ok, 0, state.bad_streak + 1)
+        new = TrainState(params=params, opt_state=opt_state, step=state.step + 1,
+                         skipped=state.skipped + (~ok).astype(jnp.int32), bad_streak=streak,
+                         bad_since=jnp.where(ok, -1, jnp.where(state.bad_streak == 0, state.step, state.bad_since)))
+        # Counters are returned as metrics too: the state itself is donated to the next step.
+        metrics = dict(metrics, lr=stats["lr"], grad_norm=stats["grad_norm"], finite=ok,
+                       applied=stats["applied"] & ok, skipped=new.skipped, bad_streak=new.bad_streak,
+                       bad_since=new.bad_since)
+        return new, metrics
+
+    def evaluate(params: Any, batch: dict, norm: dict, key: jax.Array) -> dict:
+        _, metrics = loss_lib.batch_loss(params, mcfg, tables, weights, key, batch, norm, 0.0)
+        n = batch["valid"].astype(jnp.float32).sum()
+        return {k: v * n for k, v in metrics.items()} | {"samples": n}
+
+    train_j = jax.jit(train, in_shardings=(s_shard, d_shard, rep), out_shardings=(s_shard, rep),
+                      donate_argnums=(0,))
+    eval_j = jax.jit(evaluate, in_shardings=(s_shard.params, d_shard, rep, rep), out_shardings=rep)
+    return Steps(train=train_j, evaluate=eval_j, mesh=mesh)
