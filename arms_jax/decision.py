@@ -1,0 +1,100 @@
+"""Policy-specific heads: object tokens pooled by tracking mask, the recall pointer, per-arm target and destination.
+
+The backbone decides, per arm, WHEN to act (mode: models.heads.ARM_MODES, from
+the model's mode head), ON WHICH OBJECT (a pointer over the S object tokens,
+plus "none") and TO WHERE (one of the receptacles). Object tokens are the
+head camera's vision tokens averaged over each slot's pixels (seg mask), plus
+a learned type embedding, plus a learned "recall pointer" embedding on the slot
+whose object id the memory retrieval names, so the backbone can point at the
+object a recall refers to even when another of the same class is in view.
+
+Params (nested dict, float32; W = model width, hw = head width, R = receptacles):
+    obj_embed [W], recall_flag [W]
+    slot_norm LayerNorm(W), slot Dense W -> 2 (per-arm score of each object token)
+    none Dense W -> 2 (per-arm "no target" score from the pooled prefix)
+    dest {"norm" LayerNorm(W), "fc1" Dense W -> hw, "fc2" Dense hw -> 2R}
+
+Single-sample functions; vmap for a batch.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from models import heads
+from models import layers as L
+from models.config import ModelConfig
+
+NUM_DEST = 3  # bin, box, tray (sim_mjx.language.RECEPTACLES)
+_MASKED = -1e9
+
+
+def init(key: jax.Array, cfg: ModelConfig) -> L.Params:
+    ks = jax.random.split(key, 6)
+    w, hw = cfg.width, cfg.head_width
+    return {"obj_embed": jax.random.normal(ks[0], (w,)) * 0.02,
+            "recall_flag": jax.random.normal(ks[1], (w,)) * 0.02,
+            "slot_norm": L.layernorm_init(w), "slot": L.dense_init(ks[2], w, heads.NUM_ARMS),
+            "none": L.dense_init(ks[3], w, heads.NUM_ARMS),
+            "dest": {"norm": L.layernorm_init(w), "fc1": L.dense_init(ks[4], w, hw),
+                     "fc2": L.dense_init(ks[5], hw, heads.NUM_ARMS * NUM_DEST)}}
+
+
+def slot_weights(seg: jax.Array, num_slots: int, grid: int) -> tuple[jax.Array, jax.Array]:
+    """Per-slot pooling weights over a grid x grid patch layout (row-major, as models.vit.patchify).
+
+    seg i32[H, W] with H, W multiples of `grid` (slot s >= 0, other codes ignored).
+    Returns (weights f32[S, grid*grid], rows summing to 1 where the slot is visible, else 0;
+    visible bool[S]).
+    """
+    h, w = seg.shape
+    if h % grid or w % grid:
+        raise ValueError(f"seg: expected a size divisible by the patch grid {grid}, got {seg.shape}")
+    onehot = (seg[..., None] == jnp.arange(num_slots)).astype(jnp.float32)        # [H, W, S]
+    counts = onehot.reshape(grid, h // grid, grid, w // grid, num_slots).sum((1, 3))  # [g, g, S]
+    counts = counts.reshape(grid * grid, num_slots).T                               # [S, P]
+    total = counts.sum(-1, keepdims=True)
+    return counts / jnp.maximum(total, 1.0), total[:, 0] > 0
+
+
+def object_tokens(params: L.Params, vis: jax.Array, seg: jax.Array, slot_uid: jax.Array,
+                  pointer_uid: jax.Array, grid: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Object tokens of the head camera.
+
+    vis [grid*grid, W] the head camera's vision tokens; seg i32[H, W]; slot_uid i32[S] (-1 absent);
+    pointer_uid i32[] the object id memory retrieval names (-1 none).
+    Returns (tokens [S, W], mask bool[S] = slot holds a tracked object, pointer bool[S]).
+    """
+    num_slots = slot_uid.shape[0]
+    weights, _ = slot_weights(seg, num_slots, grid)
+    pooled = weights.astype(vis.dtype) @ vis
+    pointer = (slot_uid == pointer_uid) & (pointer_uid >= 0)
+    tokens = (pooled + params["obj_embed"].astype(vis.dtype)
+              + pointer[:, None].astype(vis.dtype) * params["recall_flag"].astype(vis.dtype))
+    return tokens, slot_uid >= 0, pointer
+
+
+def decision_logits(params: L.Params, prefix_out: jax.Array, prefix_mask: jax.Array, obj_start: int,
+                    obj_mask: jax.Array) -> dict[str, jax.Array]:
+    """Per-arm target pointer and destination from the backbone's prefix outputs.
+
+    prefix_out [Tp, W], prefix_mask [Tp]; the S object tokens sit at [obj_start, obj_start + S)
+    (static), obj_mask bool[S]. Returns {"slot": [2, S+1] logits (index S = no target; absent
+    slots at -1e9), "dest": [2, NUM_DEST]} float32.
+    """
+    s = obj_mask.shape[0]
+    obj = L.layernorm(params["slot_norm"], prefix_out[obj_start:obj_start + s])        # [S, W]
+    per_slot = L.dense(params["slot"], obj).T.astype(jnp.float32)                      # [2, S]
+    per_slot = jnp.where(obj_mask[None], per_slot, _MASKED)
+    pooled = heads.masked_mean(prefix_out, prefix_mask)
+    none = L.dense(params["none"], pooled).astype(jnp.float32)                         # [2]
+    d = params["dest"]
+    x = L.layernorm(d["norm"], pooled)
+    dest = L.dense(d["fc2"], jax.nn.gelu(L.dense(d["fc1"], x), approximate=True))
+    return {"slot": jnp.concatenate([per_slot, none[:, None]], axis=1),
+            "dest": dest.reshape(heads.NUM_ARMS, NUM_DEST).astype(jnp.float32)}
+
+
+def slot_of_choice(choice: jax.Array, num_slots: int) -> jax.Array:
+    """Pointer index (argmax of "slot" logits) -> slot, -1 for "none"."""
+    return jnp.where(choice >= num_slots, -1, choice).astype(jnp.int32)
