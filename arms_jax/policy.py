@@ -150,8 +150,10 @@ class Policy:
     def frags(self) -> sentences.Fragments:
         return sentences.fragments()
 
-    def _dest_targets(self) -> jax.Array:
-        return jnp.asarray(np.stack([expert.receptacle_target(self.scene, n) for n in language.RECEPTACLES]))
+    def _dest_commands(self) -> tuple[jax.Array, jax.Array]:
+        """(target [3, 3], long-side axis [3, 2]) per receptacle, as the oracle commands its skills."""
+        cmds = [expert.receptacle_command(self.scene, 0, n) for n in language.RECEPTACLES]
+        return jnp.stack([c.target for c in cmds]), jnp.stack([c.target_axis for c in cmds])
 
     # ---- init ------------------------------------------------------------------------------------
     def init_params(self, key: jax.Array) -> dict:
@@ -354,10 +356,11 @@ class Policy:
             if obs.world is None:
                 raise ConfigError("policy.executor: 'skill' needs obs.world (observe(..., with_world=True))")
             model, data = obs.world
-            tgt = self._dest_targets()[jnp.maximum(ps.arm_dest, 0)]
+            targets, axes = self._dest_commands()
+            dest = jnp.maximum(ps.arm_dest, 0)
             cmds = expert.stack_commands(*(expert.command(
-                jnp.maximum(ps.arm_slot[a], 0), tgt[a], cmd_id=ps.cmd_id[a], active=ps.arm_open[a],
-                verb=jnp.maximum(ps.arm_dest[a], 0)) for a in range(NUM_ARMS)))
+                jnp.maximum(ps.arm_slot[a], 0), targets[dest[a]], cmd_id=ps.cmd_id[a], active=ps.arm_open[a],
+                verb=dest[a], target_axis=axes[dest[a]]) for a in range(NUM_ARMS)))
             action, new_ex, einfo = expert.expert_step(self.scene, model, data, ps.expert, cmds,
                                                        oracle.OracleConfig().expert)
             keep = lambda old, new: jnp.where(paused.reshape((2,) + (1,) * (old.ndim - 1)), old, new)  # noqa

@@ -38,7 +38,7 @@ from sim_mjx.scene import ARM_X, ARM_Y
 NT = streams.MAX_EVENTS + streams.MAX_INSTR      # task rows: appearances, then instructions
 PENDING, ACTIVE, DONE, FAILED = range(4)
 MODES = ("continue", "begin", "withhold")         # per-arm decision, as models.heads.ARM_MODES
-HISTORY = 16                                      # completed actions the oracle remembers exactly
+HISTORY = 64                                      # completed actions the oracle remembers exactly (an episode has <= 9)
 RECALL_PRIORITY = 1                               # recall / relocate tier (guards speak theirs)
 VERB_OF_DEST = ("stowed", "boxed", "placed")     # a completed action's verb, by destination receptacle
 

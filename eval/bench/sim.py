@@ -1,0 +1,164 @@
+"""World throughput: env ticks/s of the batched dual-arm world, with the MuJoCo C reference.
+
+Columns (each a row per impl x batch): `physics` (env.step, joint targets held),
+`camera` (physics + the 64x64 RGB-D head camera), `full` (physics + camera +
+scripted expert + arm-arm contact queries over the expert's plan), and `mujoco_c`
+(`mujoco.rollout.rollout` of the same MJCF on all cores and on one thread).
+A tick is one 50 Hz control step (`substeps` physics steps).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+HELP = "env ticks/s: physics, +camera, +expert+contact queries, vs mujoco.rollout"
+COLUMNS = ("physics", "camera", "full", "mujoco_c")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--batch", default="", help="comma list of batch sizes (default 1,16,64,256 on CPU; "
+                   "1,64,512,4096,8192 on GPU)")
+    p.add_argument("--ticks", type=int, default=10, help="control ticks per timed call")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--impl", default="jax", help="comma list of MJX impls: jax, warp")
+    p.add_argument("--columns", default=",".join(COLUMNS), help=f"comma list of {', '.join(COLUMNS)}")
+    p.add_argument("--num-slots", type=int, default=4, help="object slots in the scene (sim.num_slots)")
+    p.add_argument("--out", default="runs/bench", help="directory for sim.md / sim.jsonl")
+
+
+def _csv(text: str, options=None, field="") -> list[str]:
+    from arms_jax.plumbing.errors import ConfigError, did_you_mean
+    items = [t.strip() for t in text.split(",") if t.strip()]
+    for t in items:
+        if options is not None and t not in options:
+            raise ConfigError(f"{field}: expected a comma list of {', '.join(options)}, got {t!r}"
+                              + did_you_mean(t, options))
+    return items
+
+
+def _tick_fn(env, column: str, scene, ticks: int):
+    """A jitted (states, expert_states) -> same, advancing `ticks` ticks of the whole batch."""
+    import jax
+    import jax.numpy as jnp
+
+    from sim_mjx import contacts, expert
+
+    home = jnp.asarray(scene.home_qpos14, jnp.float32)
+    cmds = expert.stack_commands(expert.command(0, expert.receptacle_target(scene, "bin"), cmd_id=1),
+                                 expert.command(1, expert.receptacle_target(scene, "tray"), cmd_id=1))
+
+    def one(s, es):
+        if column != "full":
+            return env.step(s, home), es
+        mm = env.model_for(s.info)
+        action, es, info = expert.expert_step(scene, mm, s.pipeline_state, es, cmds)
+        _, collide = contacts.plan_distance(scene, mm, s.pipeline_state, info["plan"], env.cfg)
+        s = env.step(s, action)
+        return s.replace(reward=collide.astype(jnp.float32)), es
+
+    def run(s, es):
+        return jax.lax.scan(lambda c, _: (jax.vmap(one)(*c), None), (s, es), None, length=ticks)[0]
+    return jax.jit(run, donate_argnums=(0, 1))
+
+
+def _init(env, scene, batch: int):
+    import jax
+    import jax.numpy as jnp
+
+    from sim_mjx import expert, objects
+    spots = [(-0.12, 0.30), (0.12, 0.30), (0.0, 0.25), (0.02, 0.40)]
+
+    def one(k):
+        s = env.reset(k)
+        for slot in range(scene.num_slots):
+            cls = int(scene.slot_classes(slot)[0])
+            xy = spots[slot % len(spots)]
+            c = objects.CLASSES[cls]
+            s = env.place_object(s, slot, cls, (xy[0], xy[1] + 0.1 * (slot // 4), c.rest_half_height), c.rest_quat)
+        return s, expert.expert_init(scene)
+    return jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(0), batch))
+
+
+def _time_jax(impl: str, column: str, batch: int, args) -> dict:
+    import jax
+
+    from eval.bench.common import time_call
+    from sim_mjx.config import SimConfig
+    from sim_mjx.env import DualArmEnv
+
+    cfg = SimConfig(num_envs=batch, impl=impl, num_slots=args.num_slots, camera=column != "physics")
+    env = DualArmEnv(cfg)
+    fn = _tick_fn(env, column, env.scene, args.ticks)
+    box = list(_init(env, env.scene, batch))
+    t0 = time.perf_counter()
+    box[:] = jax.block_until_ready(fn(*box))
+    compile_s = time.perf_counter() - t0
+
+    def call():
+        box[:] = jax.block_until_ready(fn(*box))
+    secs = min(time_call(call, warmup=0, repeats=args.repeats))
+    return {"impl": impl, "column": column, "batch": batch, "ticks_per_s": batch * args.ticks / secs,
+            "ms_per_tick": 1e3 * secs / args.ticks, "compile_s": compile_s}
+
+
+def _time_mujoco_c(batch: int, nthread: int, args) -> dict:
+    import mujoco
+    import numpy as np
+    from mujoco import rollout
+
+    from eval.bench.common import time_call
+    from sim_mjx.config import SimConfig
+    from sim_mjx.scene import build_scene
+
+    scene = build_scene(SimConfig(num_slots=args.num_slots))
+    m = scene.model
+    d = mujoco.MjData(m)
+    d.qpos[:] = scene.home_qpos()
+    d.ctrl[:] = scene.home_qpos14
+    mujoco.mj_forward(m, d)
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    x0 = np.zeros(mujoco.mj_stateSize(m, spec))
+    mujoco.mj_getState(m, d, x0, spec)
+    nstep = args.ticks * scene.substeps
+    ctrl = np.tile(scene.home_qpos14, (batch, nstep, 1))
+    x0 = np.tile(x0, (batch, 1))
+    datas = [mujoco.MjData(m) for _ in range(nthread)]
+    with rollout.Rollout(nthread=nthread) as r:
+        secs = min(time_call(lambda: r.rollout(m, datas, x0, ctrl), warmup=1, repeats=args.repeats))
+    return {"impl": f"mujoco C, {nthread} thread{'s' if nthread > 1 else ''}", "column": "physics",
+            "batch": batch, "ticks_per_s": batch * args.ticks / secs, "ms_per_tick": 1e3 * secs / args.ticks,
+            "compile_s": 0.0}
+
+
+def run(args: argparse.Namespace) -> int:
+    import jax
+
+    from arms_jax.plumbing import compile_cache
+    from eval.bench.common import write_results
+    compile_cache.enable()  # first compiles of the world take minutes on a small CPU
+    columns = _csv(args.columns, COLUMNS, "--columns")
+    impls = _csv(args.impl, ("jax", "warp"), "--impl")
+    gpu = jax.devices()[0].platform == "gpu"
+    batches = [int(b) for b in _csv(args.batch)] or ([1, 64, 512, 4096, 8192] if gpu else [1, 16, 64, 256])
+    if not gpu:
+        batches = [b for b in batches if b <= 256] or [256]  # shared CPU: cap the batch
+    rows = []
+    for b in batches:
+        for impl in impls:
+            for col in [c for c in columns if c != "mujoco_c"]:
+                try:
+                    rows.append(_time_jax(impl, col, b, args))
+                except Exception as e:  # an impl missing here (e.g. warp without a GPU) is a row, not a crash
+                    rows.append({"impl": impl, "column": col, "batch": b, "error": f"{type(e).__name__}: {e}"[:120]})
+                print(rows[-1], flush=True)
+        if "mujoco_c" in columns:
+            for n in sorted({os.cpu_count() or 1, 1}, reverse=True):
+                rows.append(_time_mujoco_c(b, n, args))
+                print(rows[-1], flush=True)
+    cols = ("impl", "column", "batch", "ticks_per_s", "ms_per_tick", "compile_s", "error")
+    rows = [{c: r.get(c, "") for c in cols} for r in rows]
+    write_results(args.out, "sim", rows, header=f"ticks per call {args.ticks}, num_slots {args.num_slots}, "
+                  "camera 64x64 (SimConfig defaults)\n")
+    return 0
+

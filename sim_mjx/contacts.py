@@ -1,0 +1,268 @@
+"""Arm-arm contact queries: signed distance between every left-arm and right-arm collision geom.
+
+Supervision for the embodied-state head's collision flag ("are the arms on a
+colliding path given current and intended motion"). Pure JAX, vmappable.
+
+Geometry, per pair of collision geoms (spheres and capsules are treated as
+segments with a radius, boxes as boxes):
+  * segment-segment: closed form (clamped closest points) minus both radii;
+  * segment-box: the box's signed distance function is convex, so along a
+    segment it is a convex function of the segment parameter; a golden-section
+    search finds its minimum, minus the segment's radius;
+  * box-box: for separated convex polytopes a closest pair of points always has
+    one point on an edge of one box, so the distance is the minimum of
+    segment-box over the 24 edges of both boxes (plus their centre axes, for
+    overlaps).
+Exact (to float32 and search tolerance) wherever geoms are separated, and for
+penetrating sphere/capsule pairs. For a penetrating pair with a box the value
+is negative (the sign is exact) but its depth is the deepest point of an edge or
+segment, which differs from MuJoCo's contact depth beyond a few millimetres
+(tests/test_contacts.py checks all of this against mj_geomDistance).
+
+`plan_distance` runs forward kinematics (`mjx.kinematics`) of intended joint
+targets over the look-ahead horizon and labels a collision when the minimum
+distance over that horizon drops below `SimConfig.contact_margin`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import threading
+from typing import Any, Optional
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from arms_jax.plumbing.errors import ConfigError, SimError
+
+_G = mujoco.mjtGeom
+_SEGMENT = (int(_G.mjGEOM_SPHERE), int(_G.mjGEOM_CAPSULE))
+_BOX = int(_G.mjGEOM_BOX)
+GOLDEN_ITERS = 28  # interval shrinks by 0.618^28 ~ 1.4e-6 of the segment length
+_INVPHI = (np.sqrt(5.0) - 1.0) / 2.0
+
+# 12 box edges as (start, end) sign patterns on the half extents
+_EDGE_SIGNS = np.array([[[-1 if k == a else sa * (1 if k == b else 0) + sb * (1 if k == c else 0)
+                          for k in range(3)],
+                         [1 if k == a else sa * (1 if k == b else 0) + sb * (1 if k == c else 0)
+                          for k in range(3)]]
+                        for a, b, c in ((0, 1, 2), (1, 2, 0), (2, 0, 1))
+                        for sa in (-1, 1) for sb in (-1, 1)], np.float32)  # [12,2,3]
+# plus the 3 axis segments through the centre: they make face-to-face overlaps (where every
+# edge lies on the other box's surface) come out negative and deepen penetration estimates
+_EDGE_SIGNS = np.concatenate([_EDGE_SIGNS, np.stack([-np.eye(3), np.eye(3)], 1).astype(np.float32)])  # [15,2,3]
+
+
+# ----------------------------------------------------------------------------- primitives
+
+
+def segment_segment_distance(p1, q1, p2, q2):
+    """Distance between segments [p1,q1] and [p2,q2] (points [...,3]) -> [...]. Closed form."""
+    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
+    a = jnp.sum(d1 * d1, -1)
+    e = jnp.sum(d2 * d2, -1)
+    f = jnp.sum(d2 * r, -1)
+    c = jnp.sum(d1 * r, -1)
+    b = jnp.sum(d1 * d2, -1)
+    eps = 1e-12
+    denom = a * e - b * b
+    # s on the first segment; degenerate (point) segments handled by the guards
+    s = jnp.where(denom > eps * jnp.maximum(a * e, eps), jnp.clip((b * f - c * e) / jnp.maximum(denom, eps), 0, 1), 0.0)
+    t = jnp.where(e > eps, (b * s + f) / jnp.maximum(e, eps), 0.0)
+    # clamp t, then recompute s for the clamped t
+    t_c = jnp.clip(t, 0.0, 1.0)
+    s = jnp.where(a > eps, jnp.clip((b * t_c - c) / jnp.maximum(a, eps), 0.0, 1.0), 0.0)
+    t = t_c
+    diff = (p1 + s[..., None] * d1) - (p2 + t[..., None] * d2)
+    return jnp.sqrt(jnp.sum(diff * diff, -1))
+
+
+def box_sdf(p, half):
+    """Signed distance of local points p[...,3] to the box |x_i| <= half_i (negative inside)."""
+    q = jnp.abs(p) - half
+    outside = jnp.sqrt(jnp.sum(jnp.maximum(q, 0.0) ** 2, -1))
+    return outside + jnp.minimum(jnp.max(q, -1), 0.0)
+
+
+def segment_box_distance(a, b, box_pos, box_mat, half):
+    """Min signed distance from segment [a,b] (world [...,3]) to a box (pos [...,3], mat [...,3,3])."""
+    la = jnp.einsum("...ji,...j->...i", box_mat, a - box_pos)
+    lb = jnp.einsum("...ji,...j->...i", box_mat, b - box_pos)
+
+    def f(t):
+        return box_sdf(la + t[..., None] * (lb - la), half)
+
+    lo = jnp.zeros(la.shape[:-1])
+    hi = jnp.ones(la.shape[:-1])
+    c = hi - _INVPHI * (hi - lo)
+    d = lo + _INVPHI * (hi - lo)
+    fc, fd = f(c), f(d)
+
+    def body(_, s):
+        lo, hi, c, d, fc, fd = s
+        left = fc < fd                       # minimum lies in [lo, d]
+        lo, hi = jnp.where(left, lo, c), jnp.where(left, d, hi)
+        x = jnp.where(left, hi - _INVPHI * (hi - lo), lo + _INVPHI * (hi - lo))
+        fx = f(x)
+        c, d, fc, fd = (jnp.where(left, x, d), jnp.where(left, c, x),
+                        jnp.where(left, fx, fd), jnp.where(left, fc, fx))
+        return lo, hi, c, d, fc, fd
+
+    _, _, _, _, fc, fd = jax.lax.fori_loop(0, GOLDEN_ITERS, body, (lo, hi, c, d, fc, fd))
+    return jnp.minimum(jnp.minimum(fc, fd), jnp.minimum(f(lo * 0.0), f(hi * 0.0 + 1.0)))
+
+
+def box_edges(pos, mat, half):
+    """World endpoints [...,15,2,3] of the 12 edges and 3 centre axes of boxes (pos [...,3], mat [...,3,3])."""
+    local = jnp.asarray(_EDGE_SIGNS) * half[..., None, None, :]
+    return pos[..., None, None, :] + jnp.einsum("...ij,...ekj->...eki", mat, local)
+
+
+def box_box_distance(pos1, mat1, half1, pos2, mat2, half2):
+    """Signed distance between two boxes [...]: min over both boxes' edges of segment-box distance."""
+    e1, e2 = box_edges(pos1, mat1, half1), box_edges(pos2, mat2, half2)
+    bcast = lambda x: jnp.broadcast_to(x[..., None, :], x.shape[:-1] + (15, x.shape[-1]))  # noqa: E731
+    bcastm = lambda x: jnp.broadcast_to(x[..., None, :, :], x.shape[:-2] + (15, 3, 3))  # noqa: E731
+    d12 = segment_box_distance(e1[..., 0, :], e1[..., 1, :], bcast(pos2), bcastm(mat2), bcast(half2))
+    d21 = segment_box_distance(e2[..., 0, :], e2[..., 1, :], bcast(pos1), bcastm(mat1), bcast(half1))
+    return jnp.minimum(jnp.min(d12, -1), jnp.min(d21, -1))
+
+
+# ----------------------------------------------------------------------------- pair tables
+
+
+@dataclasses.dataclass(frozen=True)
+class PairTable:
+    """Static left x right collision-geom pairs of a scene, grouped by shape kind."""
+    seg_seg: np.ndarray   # [N,2] geom ids (left, right), both sphere/capsule
+    seg_box: np.ndarray   # [N,2] (segment geom, box geom) -- either arm may own either
+    box_box: np.ndarray   # [N,2]
+    pairs: np.ndarray     # [P,2] all (left, right) pairs in the order of `pair_distances`
+    order: np.ndarray     # [P] index into concat(seg_seg, seg_box, box_box) giving `pairs` order
+
+
+_CACHE: dict[int, tuple[Any, PairTable]] = {}
+_LOCK = threading.Lock()
+
+
+def pair_table(scene: Any) -> PairTable:
+    """The (cached) pair table of `scene`; raises SimError for an unsupported arm geom type."""
+    with _LOCK:
+        hit = _CACHE.get(id(scene))
+        if hit is not None and hit[0] is scene:
+            return hit[1]
+    m = scene.model
+    left, right = (np.asarray(g, np.int64) for g in scene.arm_geoms)
+    for g in np.concatenate([left, right]):
+        if int(m.geom_type[g]) not in (*_SEGMENT, _BOX):
+            raise SimError(f"contacts: arm geom {m.geom(int(g)).name or int(g)} has type "
+                           f"{mujoco.mjtGeom(m.geom_type[g]).name}; expected a sphere, capsule or box")
+    groups: dict[str, list] = {"seg_seg": [], "seg_box": [], "box_box": []}
+    where = []
+    for gl in left:
+        for gr in right:
+            bl, br = m.geom_type[gl] == _BOX, m.geom_type[gr] == _BOX
+            if not bl and not br:
+                key, pair = "seg_seg", (gl, gr)
+            elif bl and br:
+                key, pair = "box_box", (gl, gr)
+            else:
+                key, pair = "seg_box", ((gr, gl) if bl else (gl, gr))
+            where.append((key, len(groups[key])))
+            groups[key].append(pair)
+    offset = {"seg_seg": 0, "seg_box": len(groups["seg_seg"]),
+              "box_box": len(groups["seg_seg"]) + len(groups["seg_box"])}
+    arr = {k: np.array(v, np.int64).reshape(-1, 2) for k, v in groups.items()}
+    t = PairTable(seg_seg=arr["seg_seg"], seg_box=arr["seg_box"], box_box=arr["box_box"],
+                  pairs=np.array([(gl, gr) for gl in left for gr in right], np.int64).reshape(-1, 2),
+                  order=np.array([offset[k] + i for k, i in where], np.int64))
+    with _LOCK:
+        _CACHE[id(scene)] = (scene, t)
+    return t
+
+
+def _segment(xpos, xmat, size, g):
+    """Endpoints and radius of sphere/capsule geoms g[N] (a sphere is a zero-length segment)."""
+    half = jnp.where(jnp.asarray(g[1]), size[g[0], 1], 0.0)
+    axis = xmat[g[0]][..., :, 2]
+    c = xpos[g[0]]
+    return c - half[..., None] * axis, c + half[..., None] * axis, size[g[0], 0]
+
+
+def pair_distances(scene: Any, geom_xpos, geom_xmat, geom_size) -> jax.Array:
+    """f32[P] signed distance of every (left, right) arm geom pair, in `pair_table(scene).pairs` order.
+
+    geom_xpos [ngeom,3], geom_xmat [ngeom,3,3] (mjx Data), geom_size [ngeom,3] (mjx Model).
+    """
+    tb = pair_table(scene)
+    types = scene.model.geom_type
+    out = []
+    if len(tb.seg_seg):
+        a1, b1, r1 = _segment(geom_xpos, geom_xmat, geom_size, (tb.seg_seg[:, 0], types[tb.seg_seg[:, 0]] == _G.mjGEOM_CAPSULE))
+        a2, b2, r2 = _segment(geom_xpos, geom_xmat, geom_size, (tb.seg_seg[:, 1], types[tb.seg_seg[:, 1]] == _G.mjGEOM_CAPSULE))
+        out.append(segment_segment_distance(a1, b1, a2, b2) - r1 - r2)
+    if len(tb.seg_box):
+        s, bx = tb.seg_box[:, 0], tb.seg_box[:, 1]
+        a, b, r = _segment(geom_xpos, geom_xmat, geom_size, (s, types[s] == _G.mjGEOM_CAPSULE))
+        out.append(segment_box_distance(a, b, geom_xpos[bx], geom_xmat[bx], geom_size[bx]) - r)
+    if len(tb.box_box):
+        g1, g2 = tb.box_box[:, 0], tb.box_box[:, 1]
+        out.append(box_box_distance(geom_xpos[g1], geom_xmat[g1], geom_size[g1],
+                                    geom_xpos[g2], geom_xmat[g2], geom_size[g2]))
+    return jnp.concatenate(out)[jnp.asarray(tb.order)]
+
+
+# ----------------------------------------------------------------------------- queries
+
+
+def arm_distance(scene: Any, mjx_model: Any, data: Any) -> jax.Array:
+    """f32[]: min signed distance (m) between the two arms at the current pose of one env.
+
+    `data` must have up-to-date geom poses (after mjx.step / forward / kinematics).
+    """
+    return jnp.min(pair_distances(scene, data.geom_xpos, data.geom_xmat, mjx_model.geom_size))
+
+
+def plan_qpos(scene: Any, qpos, plan):
+    """qpos [nq] with the arm joints set to an ALOHA-order target [14] (fingers from the gripper entries)."""
+    adr = np.asarray(scene.arm_qpos_adr)
+    grip = np.asarray(scene.gripper_qpos_adr)
+    travel = float(getattr(scene, "finger_travel"))
+    q = qpos.at[adr[0]].set(plan[0:6]).at[adr[1]].set(plan[7:13])
+    q = q.at[grip[0]].set(plan[6] * travel).at[grip[1]].set(plan[13] * travel)
+    return q
+
+
+def check_plan(plan_shape: tuple, cfg: Any) -> int:
+    """The look-ahead horizon for a plan of `plan_shape` ([P,14]); ConfigError when it does not fit."""
+    if len(plan_shape) != 2 or plan_shape[1] != 14:
+        raise ConfigError(f"plan: expected joint targets of shape [P, 14] in ALOHA order, got {tuple(plan_shape)}")
+    h = int(cfg.contact_horizon)
+    if h > plan_shape[0]:
+        raise ConfigError(f"sim.contact_horizon: expected at most the plan length {plan_shape[0]}, got {h}")
+    return h
+
+
+def plan_distance(scene: Any, mjx_model: Any, data: Any, plan, cfg: Optional[Any] = None):
+    """Arm-arm distance along the intended motion of one env.
+
+    plan: f32[P,14] ALOHA-order joint targets for the next P ticks (P >= cfg.contact_horizon).
+    Returns (min_dist f32[H], collide bool[]) with H = cfg.contact_horizon: the min signed
+    distance at each intended pose (forward kinematics with the arm joints at the targets),
+    and whether the current pose or any of them is closer than cfg.contact_margin.
+    cfg defaults to scene.cfg.
+    """
+    from mujoco import mjx
+    cfg = scene.cfg if cfg is None else cfg
+    h = check_plan(tuple(plan.shape), cfg)
+    geom_size = mjx_model.geom_size
+
+    def at(target):
+        d = mjx.kinematics(mjx_model, data.replace(qpos=plan_qpos(scene, data.qpos, target)))
+        return jnp.min(pair_distances(scene, d.geom_xpos, d.geom_xmat, geom_size))
+
+    min_dist = jax.vmap(at)(plan[:h])
+    now = arm_distance(scene, mjx_model, data)
+    collide = (jnp.minimum(now, jnp.min(min_dist)) < cfg.contact_margin)
+    return min_dist, collide

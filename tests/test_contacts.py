@@ -1,0 +1,167 @@
+"""Arm-arm contact queries checked against MuJoCo C's mj_geomDistance (float64)."""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from arms_jax.plumbing.errors import ConfigError
+from sim_mjx import contacts
+from sim_mjx.config import SimConfig
+from sim_mjx.scene import build_scene
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return build_scene(SimConfig(num_slots=2))
+
+
+@pytest.fixture(scope="module")
+def batched_pairs(scene):
+    size = jnp.asarray(scene.model.geom_size, jnp.float32)
+    return jax.jit(jax.vmap(lambda x, m: contacts.pair_distances(scene, x, m, size)))
+
+
+def _random_arm_qpos(scene, rng, n):
+    """n qpos with both arms at random joint angles; half the waists turned toward each other."""
+    m = scene.model
+    q = np.tile(scene.home_qpos(), (n, 1))
+    for a in range(2):
+        for k, adr in enumerate(scene.arm_qpos_adr[a]):
+            j = int(np.nonzero(m.jnt_qposadr == adr)[0][0])
+            lo, hi = m.jnt_range[j]
+            q[:, adr] = rng.uniform(lo, hi, n)
+        inward = -1.0 if a == 0 else 1.0  # waist angle that swings the arm toward the middle
+        q[: n // 2, scene.arm_qpos_adr[a][0]] = inward * rng.uniform(0.2, 1.4, n // 2)
+        q[: n // 2, scene.arm_qpos_adr[a][1]] = rng.uniform(0.0, 1.2, n // 2)
+        q[:, scene.gripper_qpos_adr[a]] = rng.uniform(0, scene.finger_travel, (n, 1))
+    return q
+
+
+def _reference(scene, xpos, xmat):
+    """[N,P] mj_geomDistance of every arm pair with geom poses written straight into MjData."""
+    m, d = scene.model, mujoco.MjData(scene.model)
+    pairs = contacts.pair_table(scene).pairs
+    out = np.zeros((len(xpos), len(pairs)))
+    for i in range(len(xpos)):
+        d.geom_xpos[:] = xpos[i]
+        d.geom_xmat[:] = xmat[i].reshape(-1, 9)
+        out[i] = [mujoco.mj_geomDistance(m, d, int(a), int(b), 10.0, None) for a, b in pairs]
+    return out
+
+
+def _kinds(scene):
+    t = scene.model.geom_type
+    box = int(mujoco.mjtGeom.mjGEOM_BOX)
+    return np.array([int(t[a] == box) + int(t[b] == box) for a, b in contacts.pair_table(scene).pairs])
+
+
+def test_matches_mujoco_on_1000_random_arm_configurations(scene, batched_pairs):
+    m, d = scene.model, mujoco.MjData(scene.model)
+    q = _random_arm_qpos(scene, np.random.default_rng(0), 1000)
+    xpos, xmat = [], []
+    for qi in q:
+        d.qpos[:] = qi
+        mujoco.mj_kinematics(m, d)
+        xpos.append(d.geom_xpos.copy())
+        xmat.append(d.geom_xmat.reshape(-1, 3, 3).copy())
+    xpos, xmat = np.array(xpos), np.array(xmat)
+    ref = _reference(scene, xpos, xmat)
+    got = np.asarray(batched_pairs(xpos.astype(np.float32), xmat.astype(np.float32)))
+    assert (ref.min(1) < 0.05).sum() >= 20, "sampler should produce near-contact configurations"
+    sep = ref >= 0
+    np.testing.assert_array_less(np.abs(got - ref)[sep], 1e-3)
+    # per-configuration minimum and the collision label at a 1 cm margin
+    assert np.abs(got.min(1) - ref.min(1))[ref.min(1) >= 0].max() <= 1e-3
+    np.testing.assert_array_equal(got.min(1) < 0.01, ref.min(1) < 0.01)
+
+
+def test_matches_mujoco_near_contact_and_penetrating(scene, batched_pairs):
+    """Right-arm geoms placed at random poses around the left-arm geoms: covers every pair kind
+    separated and penetrating."""
+    m, d = scene.model, mujoco.MjData(scene.model)
+    rng = np.random.default_rng(1)
+    d.qpos[:] = scene.home_qpos()
+    mujoco.mj_kinematics(m, d)
+    left, right = scene.arm_geoms
+    n = 600
+    xpos = np.tile(d.geom_xpos, (n, 1, 1))
+    xmat = np.tile(d.geom_xmat.reshape(1, -1, 3, 3), (n, 1, 1, 1))
+    for i in range(n):
+        for g in right:
+            xpos[i, g] = d.geom_xpos[rng.choice(left)] + rng.normal(0, 0.03, 3)
+            quat = rng.normal(size=4)
+            mat = np.zeros(9)
+            mujoco.mju_quat2Mat(mat, quat / np.linalg.norm(quat))
+            xmat[i, g] = mat.reshape(3, 3)
+    ref = _reference(scene, xpos, xmat)
+    got = np.asarray(batched_pairs(xpos.astype(np.float32), xmat.astype(np.float32)))
+    kinds = np.broadcast_to(_kinds(scene), ref.shape)
+    sep, pen = ref >= 0, ref < -1e-4
+    assert sep.sum() > 1000 and (pen & (kinds == 2)).sum() > 50 and (pen & (kinds == 0)).sum() > 20
+    # separated and shallow (< 2 mm) penetration: within 1 mm of MuJoCo for every pair kind
+    np.testing.assert_array_less(np.abs(got - ref)[ref >= -2e-3], 1e-3)
+    # sphere/capsule pairs are exact at any depth
+    np.testing.assert_array_less(np.abs(got - ref)[pen & (kinds == 0)], 1e-3)
+    # deeper penetration of a pair with a box: the sign (hence the collision label) agrees
+    assert (got[pen] < 0).all()
+
+
+def test_segment_distance_closed_forms():
+    z = jnp.zeros(3)
+    # parallel segments 1 apart, crossing segments, and a point against a segment
+    p = jnp.array([[0, 0, 0], [0, 0, 0], [2, 2, 0.0]])
+    q = jnp.array([[1, 0, 0], [1, 1, 0], [2, 2, 0.0]])
+    p2 = jnp.array([[0, 1, 0], [1, 0, 1], [0, 0, 0.0]])
+    q2 = jnp.array([[1, 1, 0], [0, 1, 1], [1, 0, 0.0]])
+    got = contacts.segment_segment_distance(p, q, p2, q2)
+    np.testing.assert_allclose(got, [1.0, 1.0, np.sqrt(1 + 4)], atol=1e-6)
+    assert float(contacts.box_sdf(z, jnp.ones(3))) == -1.0
+
+
+def test_plan_distance_matches_per_pose_kinematics(scene):
+    cfg = dataclasses.replace(scene.cfg, contact_horizon=3, contact_margin=0.02)
+    mm = scene.mjx_model("jax")
+    m, d = scene.model, mujoco.MjData(scene.model)
+    d.qpos[:] = scene.home_qpos()
+    mujoco.mj_forward(m, d)
+    dx = mjx.put_data(m, d)
+    home = np.asarray(scene.home_qpos14, np.float32)
+    plan = np.tile(home, (4, 1))
+    plan[1:, 0] = -1.2   # left waist swings right, toward the other arm
+    plan[1:, 7] = 1.2
+    plan[2:, 1] = 0.6
+    plan[2:, 8] = 0.6
+    min_dist, collide = jax.jit(lambda dd, p: contacts.plan_distance(scene, mm, dd, p, cfg))(dx, jnp.asarray(plan))
+    assert min_dist.shape == (3,)
+    for k in range(3):
+        dk = mujoco.MjData(m)
+        dk.qpos[:] = np.asarray(contacts.plan_qpos(scene, jnp.asarray(d.qpos), jnp.asarray(plan[k])))
+        mujoco.mj_kinematics(m, dk)
+        # forward kinematics agrees with MuJoCo C's (pair geometry is checked above)
+        ref = float(jnp.min(contacts.pair_distances(scene, jnp.asarray(dk.geom_xpos),
+                                                    jnp.asarray(dk.geom_xmat.reshape(-1, 3, 3)),
+                                                    jnp.asarray(m.geom_size))))
+        assert abs(float(min_dist[k]) - ref) < 1e-4
+        mj = min(mujoco.mj_geomDistance(m, dk, int(a), int(b), 10.0, None) for a, b in contacts.pair_table(scene).pairs)
+        assert (mj < 0) == (ref < 0)
+    assert float(min_dist[0]) > 0.02 > float(min_dist[2])  # the plan brings the arms into contact
+    now = float(contacts.arm_distance(scene, mm, dx))
+    assert bool(collide) == (min(now, float(min_dist.min())) < 0.02)
+
+
+def test_bad_plan_and_horizon(scene):
+    mm = scene.mjx_model("jax")
+    d = mujoco.MjData(scene.model)
+    mujoco.mj_forward(scene.model, d)
+    dx = mjx.put_data(scene.model, d)
+    cfg = dataclasses.replace(scene.cfg, contact_horizon=5)
+    with pytest.raises(ConfigError, match="sim.contact_horizon"):
+        contacts.plan_distance(scene, mm, dx, jnp.zeros((4, 14)), cfg)
+    with pytest.raises(ConfigError, match=r"\[P, 14\]"):
+        contacts.plan_distance(scene, mm, dx, jnp.zeros((8, 12)), cfg)
