@@ -1,0 +1,50 @@
+"""`arms eval --suite table2 --ckpt RUN`: every Table 2 row on families A–D, one report."""
+from __future__ import annotations
+
+import argparse
+import os
+
+HELP = "evaluate a trained run (every baseline, ARMS, every ablation, Oracle) and write report.md + plots"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--suite", default="table2", help="evaluation suite (table2)")
+    p.add_argument("--ckpt", default=None, help="training run directory (RUN with config.json and checkpoints/); "
+                   "without it only the Oracle row runs")
+    p.add_argument("--device", choices=("cpu", "gpu"), default=None, help="JAX platform (default: JAX's choice)")
+    p.add_argument("--episodes", type=int, default=None, help="episodes per family (default: eval.episodes_per_family)")
+    p.add_argument("--rows", nargs="*", default=None, help="only these rows (names as in the report)")
+    p.add_argument("--families", default="ABCD", help="families to run, e.g. AB")
+    p.add_argument("--batch", type=int, default=None, help="envs per batch (default: sim.num_envs)")
+    p.add_argument("--ticks", type=int, default=None, help="ticks per episode (default: stream.ticks)")
+    p.add_argument("--instructions", default=None, help="a template file with your own paraphrases "
+                   "(the keys of sim_mjx/data/instructions.json)")
+    p.add_argument("--no-video", action="store_true", help="skip the MP4s")
+    p.add_argument("--out", default="arms_out/eval", help="output directory")
+
+
+def run(args: argparse.Namespace) -> int:
+    from arms_jax.plumbing.errors import ConfigError
+    if args.device is not None:
+        os.environ["JAX_PLATFORMS"] = "cuda" if args.device == "gpu" else "cpu"
+    import jax
+    if args.device is not None:
+        want = "gpu" if args.device == "gpu" else "cpu"
+        got = jax.devices()[0].platform
+        if got != want:
+            raise ConfigError(f"--device: expected a {want} device, JAX runs on {got}")
+    from arms_jax.plumbing import compile_cache
+    compile_cache.enable()
+    from eval import suites
+    if args.suite not in suites.SUITES:
+        raise ConfigError(f"--suite: expected one of {', '.join(suites.SUITES)}, got {args.suite!r}")
+    if args.episodes is not None and args.episodes < 1:
+        raise ConfigError(f"--episodes: expected an int >= 1, got {args.episodes}")
+    if args.instructions is not None and not os.path.exists(args.instructions):
+        raise ConfigError(f"--instructions: file {args.instructions} not found")
+    path = suites.run_table2(args.out, ckpt=args.ckpt, episodes=args.episodes, rows=args.rows,
+                             instructions=args.instructions, batch=args.batch, ticks=args.ticks,
+                             families=tuple(args.families), video=not args.no_video,
+                             cli_cfg=getattr(args, "cfg", None))
+    print(f"report: {path}")
+    return 0

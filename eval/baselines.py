@@ -1,0 +1,215 @@
+"""The rows of Table 2: baselines, ARMS, its ablations and the Oracle, as `eval.online.Agent`s.
+
+Every learned row is the ARMS policy (arms_jax.policy) with the same backbone
+and checkpoint, changed only through `PolicyConfig` (so all rows share data
+and training budget), except Recognition→Controller, which wraps it:
+
+| row | PolicyConfig / wrapper |
+|---|---|
+| Fixed-rate VLA (sliding window) | backbone every `FIXED_RATE_STRIDE` ticks, no memory, no embodied-state segment |
+| MemoryVLA | memory without agent tags (perceptual bank, K = 16, consolidation), hard interrupt (one task at a time), no embodied-state segment |
+| SwitchVLA | no memory, hard interrupt (the newest task takes over and stops the other arm) |
+| Recognition→Controller | the policy's front-end (gate, state head) with a naive controller forcing every decision; no memory, no embodied-state |
+| ARMS | the checkpoint's PolicyConfig |
+| w/o memory module, w/o agent-causal tags, memory w/o temporal order, w/o embodied-state head, hard interrupt | one field each |
+| Oracle / Human | sim_mjx.oracle (scripted, not learned) |
+
+`policy_agent(name, policy, params)` adapts any `arms_jax.policy.Policy` to
+the Online runner: it stages the stream, tracks completions, builds the
+`PolicyObs`, runs `batch_step` (one batch-level cond skips the backbone when
+no env wakes), steps the env and records the world facts and the readouts the
+Probe protocol needs. Its memory claims (Hist) are read from the final memory.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from arms_jax import observation as obs_lib
+from arms_jax.plumbing.errors import ConfigError, did_you_mean
+from arms_jax.policy_config import PolicyConfig
+from eval.online import UNKNOWN_PINCH, Agent, oracle_agent, world_facts
+from eval.rollout_log import MemoryClaim
+from models import tokenizer as tok
+from sim_mjx import objects, streams
+
+FIXED_RATE_STRIDE = 10          # ticks between backbone calls of the Fixed-rate baseline (5 Hz at 50 Hz)
+MEMORYVLA_CAPACITY = 16         # the perceptual memory bank of the MemoryVLA-style baseline
+
+BASELINES: dict[str, Callable[[PolicyConfig], PolicyConfig]] = {
+    "Fixed-rate VLA (sliding window)": lambda pc: dataclasses.replace(
+        pc, backbone_stride=FIXED_RATE_STRIDE, memory_mode="none", embodied_state=False),
+    "MemoryVLA": lambda pc: dataclasses.replace(
+        pc, memory_mode="no_agent_tags", memory_capacity=MEMORYVLA_CAPACITY,
+        memory_sentence_items=min(pc.memory_sentence_items, MEMORYVLA_CAPACITY), hard_interrupt=True,
+        embodied_state=False),
+    "SwitchVLA": lambda pc: dataclasses.replace(pc, memory_mode="none", hard_interrupt=True),
+}
+RECOGNITION_CONTROLLER = "Recognition→Controller"
+ABLATIONS: dict[str, Callable[[PolicyConfig], PolicyConfig]] = {
+    "w/o memory module": lambda pc: dataclasses.replace(pc, memory_mode="none"),
+    "w/o agent-causal tags": lambda pc: dataclasses.replace(pc, memory_mode="no_agent_tags"),
+    "memory w/o temporal order": lambda pc: dataclasses.replace(pc, memory_mode="no_temporal_order"),
+    "w/o embodied-state head": lambda pc: dataclasses.replace(pc, embodied_state=False),
+    "hard interrupt (no async concurrency)": lambda pc: dataclasses.replace(pc, hard_interrupt=True),
+}
+ARMS, ORACLE = "ARMS", "Oracle / Human"
+TABLE2_ROWS = tuple(BASELINES) + (RECOGNITION_CONTROLLER, ARMS) + tuple(ABLATIONS) + (ORACLE,)
+
+# readouts kept per tick for the Probe protocol and the videos
+POLICY_RECORD = ("gate_on", "primitive", "collision", "recall_uid", "arm_open", "backbone_called",
+                 "memory_valid")
+
+
+def row_config(row: str, base: PolicyConfig) -> PolicyConfig:
+    """The PolicyConfig of a learned row of Table 2 (ARMS: `base` itself)."""
+    if row == ARMS:
+        return base
+    if row == RECOGNITION_CONTROLLER:
+        return dataclasses.replace(base, memory_mode="none", embodied_state=False)
+    fn = BASELINES.get(row) or ABLATIONS.get(row)
+    if fn is None:
+        raise ConfigError(f"eval row: expected one of {', '.join(TABLE2_ROWS)}, got {row!r}"
+                          + did_you_mean(row, TABLE2_ROWS))
+    cfg = fn(base)
+    cfg.validate()
+    return cfg
+
+
+# ---------------------------------------------------------------- instructions of the split
+
+def instruction_tables(programs, instr_len: int, split: str, path: Optional[str] = None) -> dict:
+    """Host side: {"ids" i32[B,N,L], "mask" bool[B,N,L]}: each program's instructions rendered
+    from the `split` templates (or a user template file `path`) and tokenized with their kind tag."""
+    B = int(np.shape(programs.in_valid)[0])
+    ids = np.zeros((B, streams.MAX_INSTR, instr_len), np.int32)
+    mask = np.zeros((B, streams.MAX_INSTR, instr_len), bool)
+    for b in range(B):
+        prog = jax.tree.map(lambda x: np.asarray(x)[b], programs)
+        valid = np.flatnonzero(prog.in_valid)
+        for n, (_, text, kind) in zip(valid, streams.instructions(prog, split, objects.CLASS_NAMES, path)):
+            ids[b, n], mask[b, n] = tok.encode(text, instr_len, prefix=(obs_lib.KIND_TAG[kind],))
+    return {"ids": jnp.asarray(ids), "mask": jnp.asarray(mask)}
+
+
+# ---------------------------------------------------------------- the ARMS policy as an Agent
+
+class PolicyCarry(NamedTuple):
+    ps: object                 # arms_jax.policy.PolicyState
+    tracker: obs_lib.CompletionTracker
+    pinch: jax.Array           # [2,3] last pinch points (arm speed)
+    controller: object         # NaiveController state (Recognition→Controller) or zeros
+
+
+def memory_claims(mem) -> tuple[MemoryClaim, ...]:
+    """What a (host, unbatched) arms_jax.memory.Memory says the robot did, in its claimed order.
+
+    Raw entries give (arm, obj_id, order); consolidated summary cells give their count of entries,
+    the newest carrying the cell's last-known object id, the older ones none (obj_id -1), ordered
+    over the cell's order range. Every completion the robot writes ended in a receptacle: "stow".
+    """
+    out = []
+    for k in np.flatnonzero(np.asarray(mem.valid)):
+        out.append((int(mem.order[k]), int(mem.arm[k]), int(mem.obj_id[k])))
+    s = mem.summary
+    for v, c, a in zip(*np.nonzero(np.asarray(s.count) > 0)):
+        n = int(s.count[v, c, a])
+        lo, hi = int(s.order_first[v, c, a]), int(s.order_last[v, c, a])
+        arm = a if a < 2 else -1
+        orders = np.linspace(lo, hi, n).round().astype(int) if lo >= 0 else np.full(n, -1)
+        for j, o in enumerate(orders):
+            out.append((int(o), int(arm), int(s.last_obj[v, c, a]) if j == n - 1 else -1))
+    out.sort(key=lambda e: e[0])
+    return tuple(MemoryClaim(arm, "stow", obj, rank) for rank, (_, arm, obj) in enumerate(out))
+
+
+def policy_agent(name: str, policy, params, split: str = "heldout", instructions_path: Optional[str] = None,
+                 controller: Optional["NaiveController"] = None) -> Agent:
+    """An `Agent` running `policy` (arms_jax.policy.Policy) with `params`; the env needs camera=True."""
+    skill = policy.policy_cfg.executor == "skill"
+
+    def init(env, params, key, state, extra):
+        if "rgb" not in state.obs:
+            raise ConfigError("sim.camera: expected True for a learned policy (it watches the head camera)")
+        return PolicyCarry(ps=policy.init_state(key, env.scene.home_qpos14),
+                           tracker=obs_lib.tracker_init(env.scene.num_slots),
+                           pinch=jnp.asarray(UNKNOWN_PINCH),
+                           controller=controller.init() if controller is not None else jnp.zeros(()))
+
+    def tick(env, params, states, carry: PolicyCarry, programs, extra):
+        states = jax.vmap(lambda s, p: streams.stage(env, s, p))(states, programs)
+        tracker, done = jax.vmap(lambda s, t: obs_lib.track_completions(env, s, t))(states, carry.tracker)
+        obs = jax.vmap(lambda s, p, i, m, d: obs_lib.observe(env, s, p, i, m, d, with_world=skill))(
+            states, programs, extra["ids"], extra["mask"], done)
+        ctrl = carry.controller
+        if controller is not None:
+            ctrl, forced = jax.vmap(controller.decide)(ctrl, obs, programs)
+            obs = obs._replace(teacher=forced)
+        action, ps, info = policy.batch_step(params, carry.ps, obs)
+        if controller is not None:
+            ctrl = jax.vmap(controller.observe)(ctrl, info)
+        states = jax.vmap(env.step)(states, action)
+        f, pinch = jax.vmap(lambda s, p, prim: world_facts(env, s, p, prim))(states, carry.pinch,
+                                                                              info["executed_primitive"])
+        return states, PolicyCarry(ps, tracker, pinch, ctrl), f, info
+
+    def host_extra(programs, split_):
+        return instruction_tables(programs, policy.policy_cfg.instr_len, split_, instructions_path)
+
+    def claims(carry: PolicyCarry):
+        return memory_claims(carry.ps.memory)
+
+    return Agent(name, init, tick, params=params, record=POLICY_RECORD, claims=claims, host_extra=host_extra)
+
+
+# ---------------------------------------------------------------- Recognition→Controller
+
+class ControllerState(NamedTuple):
+    handled: jax.Array     # bool[S] slots the controller already sent an arm to
+    fired: jax.Array       # bool[] the gate fired on the previous tick
+
+
+@dataclasses.dataclass(frozen=True)
+class NaiveController:
+    """A naive executor driven by the recognition front-end (no memory, no embodied state).
+
+    Whenever the policy's gate fired on the previous tick or an instruction is new, every free
+    arm is told to begin on the newest tracked object it has not handled yet, to the destination
+    of the newest spoken instruction (its text parsed perfectly: the front-end "answers"). It
+    never withholds, never orders by priority and never consults the past.
+    """
+    num_slots: int
+
+    def init(self) -> ControllerState:
+        return ControllerState(handled=jnp.zeros((self.num_slots,), bool), fired=jnp.zeros((), bool))
+
+    def decide(self, st: ControllerState, obs, program) -> tuple[ControllerState, obs_lib.Teacher]:
+        visible = (obs.slot_uid >= 0) & ~st.handled
+        newest = jnp.argmax(jnp.where(visible, obs.slot_uid, -1))
+        spoken = obs.instr_spoken
+        last = jnp.argmax(jnp.where(spoken, program.in_tick * 8 + jnp.arange(streams.MAX_INSTR), -1))
+        go = visible.any() & (st.fired | obs.instr_new.any())
+        mode = jnp.where(go, 1, 0) * jnp.ones((2,), jnp.int32)          # begin (a busy arm reads it as continue)
+        slot = jnp.where(go, newest, -1) * jnp.ones((2,), jnp.int32)
+        dest = program.in_dest[last] * jnp.ones((2,), jnp.int32)
+        handled = st.handled.at[newest].set(st.handled[newest] | go)
+        t = obs_lib.teacher(mode=mode, slot=slot, dest=dest)
+        return st._replace(handled=handled), t
+
+    def observe(self, st: ControllerState, info: dict) -> ControllerState:
+        return st._replace(fired=info["gate_fire"].any())
+
+
+def make_agent(row: str, policy_cls, base_cfg: PolicyConfig, model_cfg, params, scene, split: str = "heldout",
+               instructions_path: Optional[str] = None) -> Agent:
+    """The Agent of any Table 2 row; `policy_cls` is arms_jax.policy.Policy (passed to keep imports light)."""
+    if row == ORACLE:
+        return dataclasses.replace(oracle_agent(), name=ORACLE)
+    cfg = row_config(row, base_cfg)
+    policy = policy_cls(cfg, model_cfg, scene.num_slots, scene)
+    ctrl = NaiveController(scene.num_slots) if row == RECOGNITION_CONTROLLER else None
+    return policy_agent(row, policy, params, split, instructions_path, controller=ctrl)

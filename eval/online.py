@@ -1,0 +1,281 @@
+"""The Online protocol: closed-loop batched rollouts of any policy over families A–D -> rollout logs.
+
+A policy under evaluation is an `Agent`: pure single-env functions that the
+runner vmaps over envs and scans over ticks,
+
+    init(env, params, key, state, extra) -> astate                      (one env; vmapped)
+    tick(env, params, states, astates, programs, extras) -> (states, astates, Facts, info)
+
+`tick` is batch-level (leading axis B on everything but `params`), so a policy
+can skip work for the whole batch with one `lax.cond` (arms_jax.policy's
+`batch_step`); `params` is a jit argument shared by all envs. `tick` stages the person's appearances, decides, steps the env and returns
+this tick's world `Facts` (read off the physics after the step, never the
+policy's claims) plus an `info` dict of readouts (`Agent.record` names which
+are kept per tick). `extra` is a per-episode pytree made on the host once
+(e.g. the tokenized instructions of the split). `claims(astate)` reads the
+policy's memory at the end (Hist); None = not recorded.
+
+Episodes are seeded per (family, index) with `jax.random.fold_in`, so every
+policy sees the same streams whatever the batch size, and a run is
+deterministic on CPU. `evaluate` runs `EvalConfig.episodes_per_family`
+episodes of each family and returns their `RolloutLog`s; the logs' specs come
+from `eval.episode_spec` (the stream program and the run's own history).
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from typing import Any, Callable, NamedTuple, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from arms_jax.plumbing.errors import ConfigError, require
+from arms_jax.plumbing.progress import bar
+from eval import episode_spec as spec_lib
+from eval.config import EvalConfig
+from eval.metrics import ticks as to_ticks
+from eval.rollout_log import MemoryClaim, RolloutLog, derive_served_actions, from_arrays
+from sim_mjx import contacts, facts, objects, oracle, streams
+
+FAMILY_INDEX = {f: i for i, f in enumerate(streams.FAMILIES)}
+
+
+class Facts(NamedTuple):
+    """World facts of one tick (one env): what the rollout log records."""
+    slot_obj: jax.Array      # i32[S] object id per slot, -1 empty
+    containment: jax.Array   # i32[S] receptacle index, -1 none
+    held_by: jax.Array       # i32[S] arm holding the slot's object, -1 none
+    arm_speed: jax.Array     # f32[2] pinch-point speed (m/s)
+    min_dist: jax.Array      # f32 arm–arm signed distance (m)
+    primitive: jax.Array     # i32[2] executed primitive per arm
+
+
+UNKNOWN_PINCH = np.full((2, 3), np.nan, np.float32)   # before the first step: speed unknown (0)
+
+
+def world_facts(env, state, prev_pinch: jax.Array, primitive: jax.Array) -> tuple[Facts, jax.Array]:
+    """Facts of `state` (after the step) and its pinch points [2,3] for the next tick's speed
+    (`prev_pinch` = UNKNOWN_PINCH on the first tick, as sim_mjx.oracle does)."""
+    scene, data, info = env.scene, state.pipeline_state, state.info
+    present = info["slot_present"]
+    rest_h = jnp.asarray(objects.class_table()["rest_half_height"])[info["slot_class"]]
+    proprio = state.obs["proprio"]
+    f = Facts(slot_obj=jnp.where(present, info["slot_uid"], -1),
+              containment=facts.containment(scene, data, present),
+              held_by=facts.held_by(scene, data, present, rest_h, jnp.stack([proprio[6], proprio[13]])),
+              arm_speed=facts.arm_speed(scene, data, prev_pinch),
+              min_dist=contacts.arm_distance(scene, env.model_for(info), data),
+              primitive=jnp.asarray(primitive, jnp.int32))
+    return f, facts.pinch_points(scene, data)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Agent:
+    """A policy under evaluation (see the module docstring). Hashed by identity (jit caches per agent)."""
+    name: str
+    init: Callable[..., Any]
+    tick: Callable[..., tuple]
+    params: Any = None
+    record: tuple[str, ...] = ()
+    claims: Optional[Callable[[Any], tuple[MemoryClaim, ...]]] = None
+    host_extra: Optional[Callable[[Any, str], Any]] = None    # (programs [B] host, split) -> extra [B, ...]
+
+
+# ---------------------------------------------------------------- the oracle as an Agent
+
+ORACLE_RECORD = ("trigger", "recall_target", "collision", "paused", "arm_mode", "arm_slot", "arm_dest")
+
+
+def oracle_agent(cfg: oracle.OracleConfig = oracle.OracleConfig()) -> Agent:
+    """The scripted oracle (sim_mjx.oracle): the ceiling row; its info carries every module's label."""
+    def init(env, params, key, state, extra):
+        return oracle.init(env.scene)
+
+    def one(env, state, os, program):
+        state, os, rec = oracle.tick(env, cfg, state, os, program)
+        f = Facts(rec.slot_obj, rec.containment, rec.held_by, rec.arm_speed, rec.min_dist, rec.primitive)
+        return state, os, f, {k: getattr(rec, k) for k in ORACLE_RECORD}
+
+    def tick(env, params, states, oss, programs, extras):
+        return jax.vmap(lambda s, o, p: one(env, s, o, p))(states, oss, programs)
+
+    def claims(os) -> tuple[MemoryClaim, ...]:
+        n = int(os.hist_n)
+        return tuple(MemoryClaim(int(os.hist_arm[k]), "stow" if int(os.hist_dest[k]) >= 0 else "move",
+                                 int(os.hist_uid[k]), k) for k in range(n))
+    return Agent("Oracle", init, tick, record=ORACLE_RECORD, claims=claims)
+
+
+# ---------------------------------------------------------------- batched rollouts
+
+def episode_keys(seed: int, families: Sequence[int], indices: Sequence[int]) -> jax.Array:
+    """[B, 2] keys of episodes (family, index): independent of how episodes are batched."""
+    base = jax.random.PRNGKey(seed)
+    return jnp.stack([jax.random.fold_in(jax.random.fold_in(base, int(f)), int(i))
+                      for f, i in zip(families, indices)])
+
+
+@functools.lru_cache(maxsize=8)
+def _composer_fn(comp: streams.Composer):
+    def one(key, family):
+        k_prog, k_env = jax.random.split(key)
+        return streams.compose(k_prog, family, comp), k_env
+    return jax.jit(jax.vmap(one))
+
+
+def compose_episodes(comp: streams.Composer, seed: int, families: Sequence[int], indices: Sequence[int]):
+    """(programs [B], env reset keys [B]) of the given episodes."""
+    return _composer_fn(comp)(episode_keys(seed, families, indices), jnp.asarray(families, jnp.int32))
+
+
+@functools.lru_cache(maxsize=16)
+def _runner(env, agent: Agent, chunk: int):
+    # sim_mjx.expert caches per-scene constants on first use; building them inside a trace would
+    # cache tracers that a later trace (another chunk length, the video run) then leaks. Build them
+    # eagerly here first.
+    from sim_mjx import expert
+    expert._constants(env.scene)
+    def run(params, states, astates, programs, extra):
+        def tick(carry, _):
+            s, a = carry
+            s, a, f, info = agent.tick(env, params, s, a, programs, extra)
+            rec = {k: info[k] for k in agent.record}
+            rec["nan_reset"] = s.info["nan_reset"]
+            return (s, a), (f, rec)
+        (s, a), out = jax.lax.scan(tick, (states, astates), None, length=chunk)
+        return s, a, out
+
+    def start(params, keys, extra):
+        def one(k, x):
+            k_env, k_pol = jax.random.split(k)
+            s = env.reset(k_env)
+            return s, agent.init(env, params, k_pol, s, x)
+        return jax.vmap(one)(keys, extra)
+    return jax.jit(start), jax.jit(run, donate_argnums=(1, 2))
+
+
+def _chunk_length(ticks: int, chunk: int) -> int:
+    """The largest divisor of `ticks` that is <= chunk (one compiled length), unless that is
+    under a quarter of `chunk`, then `chunk` itself (the tail compiles a second length)."""
+    chunk = max(1, min(chunk, ticks))
+    d = max(k for k in range(1, chunk + 1) if ticks % k == 0)
+    return d if d >= max(1, chunk // 4) else chunk
+
+
+class Run(NamedTuple):
+    """Host arrays of one batched rollout: facts [B, T, ...], records [B, T, ...], final agent states."""
+    facts: Facts
+    records: dict
+    final: Any
+    programs: Any
+    seconds: float
+
+
+def rollout(env, agent: Agent, programs, keys: jax.Array, ticks: int, chunk: int = 50, split: str = "heldout",
+            desc: str = "") -> Run:
+    """Run `agent` on a batch of programs for `ticks` ticks from reset (chunks of `chunk` ticks)."""
+    require(ticks >= 1, "stream.ticks", "an int >= 1", ticks, ConfigError)
+    chunk = _chunk_length(ticks, chunk)
+    host_programs = jax.tree.map(np.asarray, programs)
+    B = int(host_programs.family.shape[0])
+    extra = agent.host_extra(host_programs, split) if agent.host_extra is not None else jnp.zeros((B,))
+    start, run = _runner(env, agent, chunk)
+    t0 = time.perf_counter()
+    states, astates = start(agent.params, keys, extra)
+    outs = []
+    done = 0
+    with bar(total=ticks, desc=desc or agent.name, unit="tick") as pb:
+        while done < ticks:
+            n = min(chunk, ticks - done)
+            if n != chunk:   # the tail: a second compiled length (only when ticks % chunk != 0)
+                _, run_tail = _runner(env, agent, n)
+                states, astates, out = run_tail(agent.params, states, astates, programs, extra)
+            else:
+                states, astates, out = run(agent.params, states, astates, programs, extra)
+            outs.append(jax.tree.map(np.asarray, out))
+            done += n
+            pb.update(n)
+    f = jax.tree.map(lambda *xs: np.concatenate(xs, 0).swapaxes(0, 1), *[o[0] for o in outs])
+    rec = {k: np.concatenate([o[1][k] for o in outs], 0).swapaxes(0, 1) for k in outs[0][1]}
+    final = jax.tree.map(np.asarray, astates)
+    return Run(facts=f, records=rec, final=final, programs=host_programs, seconds=time.perf_counter() - t0)
+
+
+def _one(tree, i: int):
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+def logs_from_run(run: Run, agent: Agent, cfg: EvalConfig, ctrl_dt: float, episodes: Sequence[int],
+                  receptacle_xy: Optional[np.ndarray] = None) -> list[RolloutLog]:
+    """One `RolloutLog` per env of `run`: facts -> served actions -> spec (history-resolved recalls)."""
+    settle = to_ticks(cfg.settle_s, ctrl_dt)
+    f = run.facts
+    logs = []
+    for i, ep in enumerate(episodes):
+        so, co, hb = f.slot_obj[i], f.containment[i], f.held_by[i]
+        served = derive_served_actions(so, co, hb, settle)
+        spec = spec_lib.episode_spec(_one(run.programs, i), ep, window_s=cfg.timeliness_window_s,
+                                     ctrl_dt=ctrl_dt, served=served, receptacle_xy=receptacle_xy)
+        claims = agent.claims(_one(run.final, i)) if agent.claims is not None else None
+        logs.append(from_arrays(spec, arm_distance=f.min_dist[i], arm_speed=f.arm_speed[i],
+                                primitive=np.clip(f.primitive[i], 0, None), slot_obj=so, containment=co,
+                                held_by=hb, ctrl_dt=ctrl_dt, settle_ticks=settle, claims=claims))
+    return logs
+
+
+def episode_plan(cfg: EvalConfig, families: Sequence[str] = streams.FAMILIES,
+                 episodes: Optional[int] = None, first: int = 0) -> list[tuple[int, int]]:
+    """(family index, episode index) of every episode, family-major; indices first .. first + n - 1
+    (a later `first` continues or shards an evaluation: episodes are seeded by index)."""
+    n = cfg.episodes_per_family if episodes is None else episodes
+    require(n >= 1, "eval.episodes_per_family", "an int >= 1", n, ConfigError)
+    bad = [f for f in families if f not in FAMILY_INDEX]
+    require(not bad, "eval.families", f"letters from {streams.FAMILIES}", bad, ConfigError)
+    require(first >= 0, "eval first episode", "an int >= 0", first, ConfigError)
+    return [(FAMILY_INDEX[f], i) for f in families for i in range(first, first + n)]
+
+
+def evaluate(env, agent: Agent, comp: streams.Composer, cfg: EvalConfig, *, ticks: int, batch: int,
+             families: Sequence[str] = streams.FAMILIES, episodes: Optional[int] = None, chunk: int = 50,
+             keep_runs: bool = False, first: int = 0) -> tuple[list[RolloutLog], dict]:
+    """Every episode of the plan in batches of `batch` envs. Returns (logs, stats).
+
+    stats: {"episodes", "ticks", "seconds", "episodes_per_s", "nan_resets", "records" (per-tick
+    readouts [E, T, ...] when keep_runs), "programs" (host programs [E] when keep_runs)}.
+    """
+    comp.check()
+    plan = episode_plan(cfg, families, episodes, first)
+    rxy = spec_lib.receptacle_xy(env.scene)
+    logs: list[RolloutLog] = []
+    seconds, nan_resets, kept = 0.0, 0, []
+    for b0 in range(0, len(plan), batch):
+        part = plan[b0:b0 + batch]
+        fams, idx = [p[0] for p in part], [p[1] for p in part]
+        pad = batch - len(part)               # keep one compiled batch size
+        fams_p, idx_p = fams + fams[:1] * pad, idx + idx[:1] * pad
+        programs, keys = compose_episodes(comp, cfg.seed, fams_p, idx_p)
+        run = rollout(env, agent, programs, keys, ticks, chunk=chunk, split=cfg.split,
+                      desc=f"{agent.name} {b0 + len(part)}/{len(plan)}")
+        if pad:
+            run = Run(*(jax.tree.map(lambda x: x[:len(part)], v) if k != "seconds" else v
+                        for k, v in run._asdict().items()))
+        seconds += run.seconds
+        nan_resets += int(run.records["nan_reset"].sum())
+        logs += logs_from_run(run, agent, cfg, env.cfg.ctrl_dt, idx, rxy)
+        if keep_runs:
+            kept.append(run)
+    stats = {"episodes": len(logs), "ticks": ticks, "seconds": seconds,
+             "episodes_per_s": len(logs) / seconds if seconds > 0 else None, "nan_resets": nan_resets}
+    if keep_runs:
+        stats["records"] = {k: np.concatenate([r.records[k] for r in kept]) for k in kept[0].records}
+        stats["programs"] = jax.tree.map(lambda *xs: np.concatenate(xs), *[r.programs for r in kept])
+    return logs, stats
+
+
+def composer_for(env, ticks: int, split: str = "heldout", path: Optional[str] = None) -> streams.Composer:
+    """The stream composer of `env`'s slot layout, `ticks` long, drawing paraphrases of `split`."""
+    n_para = max(streams.language.num_paraphrases(k, split, path) for k in range(len(streams.language.KINDS)))
+    return streams.Composer(slot_kind=tuple(env.scene.slot_kind), length=ticks, paraphrases=n_para)

@@ -1,0 +1,124 @@
+"""The Probe protocol: module readouts against the construction script's labels, without moving.
+
+The oracle drives the arms (so every policy sees the same, correct behaviour)
+while the policy under test watches: each tick it receives the same
+observation a closed-loop run would give (camera, instructions, the robot's
+completions) and runs its every-tick modules; its action is discarded. Its
+`info` readouts are then scored against the oracle's labels
+(eval.metrics' Probe metrics, docs/METRICS.md §4):
+
+* gate paired accuracy: per fired guard, the gate of its instruction read one
+  tick before the trigger (label "no") and `gate_delay` ticks after (label
+  "yes"); only triggers whose oracle labels are (no, yes) are scored;
+* recall target identification: the object id memory retrieval points to
+  (`recall_uid`) vs the oracle's `recall_target`, at every tick a recall is open;
+* primitive accuracy (per arm, every tick) and collision accuracy / F1.
+"""
+from __future__ import annotations
+
+from typing import Optional, Sequence
+
+import jax
+import numpy as np
+
+from arms_jax import observation as obs_lib
+from eval import episode_spec as spec_lib
+from eval import metrics
+from eval.baselines import PolicyCarry, instruction_tables
+from eval.online import ORACLE_RECORD, UNKNOWN_PINCH, Agent, Facts
+from sim_mjx import oracle, streams
+
+READOUTS = ("gate_on", "primitive", "collision", "recall_uid")
+GATE_DELAY = 5   # ticks after the trigger at which the gate must be on (0.1 s at 50 Hz)
+
+
+def probe_agent(policy, params, cfg: oracle.OracleConfig = oracle.OracleConfig(), split: str = "heldout",
+                instructions_path: Optional[str] = None) -> Agent:
+    """The oracle acts; `policy` (arms_jax.policy.Policy) perceives. Records labels and readouts
+    (readouts prefixed "read_")."""
+    skill = policy.policy_cfg.executor == "skill"
+
+    def init(env, params, key, state, extra):
+        return (oracle.init(env.scene),
+                PolicyCarry(policy.init_state(key, env.scene.home_qpos14), obs_lib.tracker_init(env.scene.num_slots),
+                            jax.numpy.asarray(UNKNOWN_PINCH), jax.numpy.zeros(())))
+
+    def tick(env, params, states, carry, programs, extra):
+        os, pc = carry
+        staged = jax.vmap(lambda s, p: streams.stage(env, s, p))(states, programs)
+        tracker, done = jax.vmap(lambda s, t: obs_lib.track_completions(env, s, t))(staged, pc.tracker)
+        obs = jax.vmap(lambda s, p, i, m, d: obs_lib.observe(env, s, p, i, m, d, with_world=skill))(
+            staged, programs, extra["ids"], extra["mask"], done)
+        _, ps, info = policy.batch_step(params, pc.ps, obs)
+        states, os, rec = jax.vmap(lambda s, o, p: oracle.tick(env, cfg, s, o, p))(states, os, programs)
+        f = Facts(rec.slot_obj, rec.containment, rec.held_by, rec.arm_speed, rec.min_dist, rec.primitive)
+        out = {k: getattr(rec, k) for k in ORACLE_RECORD}
+        out.update({f"read_{k}": info[k] for k in READOUTS})
+        return states, (os, pc._replace(ps=ps, tracker=tracker)), f, out
+
+    def host_extra(programs, split_):
+        return instruction_tables(programs, policy.policy_cfg.instr_len, split_, instructions_path)
+
+    record = ORACLE_RECORD + tuple(f"read_{k}" for k in READOUTS)
+    return Agent("probe", init, tick, params=params, record=record, host_extra=host_extra)
+
+
+def gate_pairs(program, trigger: np.ndarray, gate: np.ndarray, delay: int = GATE_DELAY
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """(before, after) gate readouts bool[P] of one episode's scorable triggers.
+
+    program: one host StreamProgram; trigger, gate: bool[T, N] oracle labels and gate readouts.
+    """
+    p = {k: np.asarray(v) for k, v in program._asdict().items()}
+    T = trigger.shape[0]
+    before, after = [], []
+    for e, n in spec_lib.guard_rows(p):
+        t = int(p["ev_tick"][e])
+        tb, ta = t - 1, t + delay
+        if tb < 0 or ta >= T or trigger[tb, n] or not trigger[ta, n]:
+            continue
+        before.append(bool(gate[tb, n]))
+        after.append(bool(gate[ta, n]))
+    return np.array(before, bool), np.array(after, bool)
+
+
+def probe_scores(records: dict, programs, episodes: Sequence[int] = (), delay: int = GATE_DELAY) -> dict:
+    """Probe metrics (percent) from a probe run's records [E, T, ...] and host programs [E].
+
+    Returns {"gate_paired", "gate_pairs_n", "recall_target", "recall_n", "primitive",
+    "collision_accuracy", "collision_f1", ...} (None where nothing is scorable).
+    """
+    E = records["trigger"].shape[0]
+    bs, as_ = [], []
+    for i in range(E):
+        b, a = gate_pairs(jax.tree.map(lambda x: x[i], programs), records["trigger"][i],
+                          records["read_gate_on"][i], delay)
+        bs.append(b)
+        as_.append(a)
+    before, after = np.concatenate(bs), np.concatenate(as_)
+    open_recall = records["recall_target"] >= 0
+    coll = metrics.collision_scores(records["read_collision"].reshape(-1), records["collision"].reshape(-1))
+    return {"gate_paired": metrics.gate_paired_accuracy(before, after), "gate_pairs_n": int(before.size),
+            "recall_target": metrics.recall_target_accuracy(records["read_recall_uid"][open_recall],
+                                                            records["recall_target"][open_recall]),
+            "recall_n": int(open_recall.sum()),
+            "primitive": metrics.primitive_accuracy(records["read_primitive"], records["primitive"]),
+            "collision_accuracy": coll["accuracy"], "collision_f1": coll["f1"]}
+
+
+def run_probe(env, policy, params, comp, cfg, *, ticks: int, batch: int, families=streams.FAMILIES,
+              episodes: Optional[int] = None, instructions_path: Optional[str] = None) -> dict:
+    """Probe a policy on the Online plan's episodes; returns `probe_scores` plus the episode count."""
+    from eval import online
+    agent = probe_agent(policy, params, split=cfg.split, instructions_path=instructions_path)
+    plan = online.episode_plan(cfg, families, episodes)
+    recs, progs = [], []
+    for b0 in range(0, len(plan), batch):
+        part = plan[b0:b0 + batch]
+        programs, keys = online.compose_episodes(comp, cfg.seed, [p[0] for p in part], [p[1] for p in part])
+        run = online.rollout(env, agent, programs, keys, ticks, split=cfg.split, desc=f"probe {b0 + len(part)}")
+        recs.append({**run.records, "primitive": run.facts.primitive})   # the oracle's executed primitive
+        progs.append(run.programs)
+    records = {k: np.concatenate([r[k] for r in recs]) for k in recs[0]}
+    programs = jax.tree.map(lambda *xs: np.concatenate(xs), *progs)
+    return {**probe_scores(records, programs), "episodes": len(plan)}

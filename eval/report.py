@@ -1,0 +1,210 @@
+"""Reports of an evaluation: report.md (rows and columns as the paper's Table 2), metrics.jsonl, PNG plots.
+
+    write_report(out_dir, results, probe=None, meta={...})
+
+`results` maps a row name (a baseline, ARMS, an ablation, Oracle) to the
+`eval.metrics.summarize` output of its logs. Writes
+
+* `report.md`: Table 2 (Recall, FG-Res, Hist, Concur, Overload, PAUC, EAS,
+  overall), EAS and every metric per family with applicable counts, the
+  Probe table beside Online EAS (the Probe/Online dissociation), and `meta`;
+* `metrics.jsonl`: one record per (row, family or "overall") with every metric;
+* `metrics_bars.png` (one panel per metric, a bar per row) and
+  `eas_by_family.png` (grouped bars).
+
+Videos of chosen episodes are written by `eval.video`.
+"""
+from __future__ import annotations
+
+import io
+from pathlib import Path
+from typing import Any, Mapping, Optional, Sequence
+
+import numpy as np
+
+from arms_jax.plumbing.metrics_log import JsonlWriter
+from arms_jax.plumbing.rundir import atomic_write_bytes, atomic_write_text
+from eval.metrics import METRICS
+
+FAMILIES = ("A", "B", "C", "D")
+PROBE_COLUMNS = ("gate_paired", "recall_target", "primitive", "collision_f1")
+
+
+def fmt(v: Optional[float]) -> str:
+    """A percentage with one decimal, 'n/a' for None."""
+    return "n/a" if v is None else f"{v:.1f}"
+
+
+def table2(results: Mapping[str, dict]) -> str:
+    """Markdown Table 2: one row per policy, the seven Online metrics over all families."""
+    cols = list(METRICS)
+    lines = ["| Method | " + " | ".join(cols) + " |", "|---|" + "---:|" * len(cols)]
+    for name, s in results.items():
+        row = s["overall"]
+        lines.append(f"| {name} | " + " | ".join(fmt(row[c]) for c in cols) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def family_table(results: Mapping[str, dict], metric: str) -> str:
+    """Markdown table of one metric per family (value and applicable n)."""
+    lines = ["| Method | " + " | ".join(FAMILIES) + " | all |", "|---|" + "---:|" * (len(FAMILIES) + 1)]
+    for name, s in results.items():
+        cells = []
+        for f in FAMILIES:
+            row = s["families"].get(f)
+            cells.append("–" if row is None else f"{fmt(row[metric])} (n={row[metric + '_n']})")
+        o = s["overall"]
+        cells.append(f"{fmt(o[metric])} (n={o[metric + '_n']})")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def probe_table(results: Mapping[str, dict], probe: Mapping[str, dict]) -> str:
+    """Probe readouts beside Online EAS: a policy can read the stream right and still fail to act."""
+    lines = ["| Method | Gate paired | Recall target | Primitive | Collision F1 | Online EAS |",
+             "|---|---:|---:|---:|---:|---:|"]
+    for name, p in probe.items():
+        eas = results.get(name, {}).get("overall", {}).get("EAS")
+        lines.append(f"| {name} | " + " | ".join(fmt(p.get(c)) for c in PROBE_COLUMNS) + f" | {fmt(eas)} |")
+    return "\n".join(lines) + "\n"
+
+
+def dissociation(results: Mapping[str, dict], probe: Mapping[str, dict]) -> list[str]:
+    """Sentences naming rows whose Probe readouts are good while Online EAS is low (or the reverse)."""
+    out = []
+    for name, p in probe.items():
+        eas = results.get(name, {}).get("overall", {}).get("EAS")
+        vals = [p.get(c) for c in PROBE_COLUMNS if p.get(c) is not None]
+        if eas is None or not vals:
+            continue
+        probe_mean = float(np.mean(vals))
+        gap = probe_mean - eas
+        if abs(gap) >= 20.0:
+            side = "reads the stream better than it acts" if gap > 0 else "acts better than its readouts suggest"
+            out.append(f"* {name}: mean Probe {probe_mean:.1f} vs Online EAS {eas:.1f} — {side} "
+                       f"(gap {gap:+.1f} points).")
+    return out
+
+
+def _plot_png(draw) -> bytes:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig = draw(plt)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def metric_bars_png(results: Mapping[str, dict]) -> bytes:
+    """One panel per metric, one bar per row (overall; missing = n/a, no bar)."""
+    names = list(results)
+
+    def draw(plt):
+        fig, axes = plt.subplots(1, len(METRICS), figsize=(2.2 * len(METRICS) + 1, 3.6), sharey=True)
+        x = np.arange(len(names))
+        for ax, m in zip(axes, METRICS):
+            vals = [results[n]["overall"][m] for n in names]
+            ax.bar(x, [v if v is not None else 0.0 for v in vals],
+                   color=["C0" if v is not None else "lightgrey" for v in vals])
+            ax.set_title(m, fontsize=9)
+            ax.set_xticks(x)
+            ax.set_xticklabels(names, rotation=70, fontsize=6, ha="right")
+            ax.set_ylim(0, 100)
+        axes[0].set_ylabel("%")
+        fig.tight_layout()
+        return fig
+    return _plot_png(draw)
+
+
+def eas_by_family_png(results: Mapping[str, dict]) -> bytes:
+    """Grouped bars: EAS per family (A..D) and overall, one colour per row."""
+    names = list(results)
+    groups = FAMILIES + ("all",)
+
+    def draw(plt):
+        fig, ax = plt.subplots(figsize=(1.6 + 1.2 * len(groups) * max(1, len(names)) / 4, 3.6))
+        width = 0.8 / max(1, len(names))
+        x = np.arange(len(groups))
+        for i, n in enumerate(names):
+            s = results[n]
+            vals = [(s["families"].get(f) or {}).get("EAS") for f in FAMILIES] + [s["overall"]["EAS"]]
+            ax.bar(x + i * width - 0.4 + width / 2, [v or 0.0 for v in vals], width, label=n)
+        ax.set_xticks(x)
+        ax.set_xticklabels(groups)
+        ax.set_ylabel("EAS (%)")
+        ax.set_ylim(0, 100)
+        ax.legend(fontsize=6, ncol=2)
+        fig.tight_layout()
+        return fig
+    return _plot_png(draw)
+
+
+def write_metrics_jsonl(path: Path, results: Mapping[str, dict], probe: Optional[Mapping[str, dict]] = None,
+                        extra: Optional[Mapping[str, dict]] = None) -> None:
+    """One record per (row, family | overall); probe and per-row extra fields on the overall record."""
+    with JsonlWriter(path, mode="w") as w:
+        for name, s in results.items():
+            for fam, row in s["families"].items():
+                w.write({"row": name, "family": fam, **row})
+            w.write({"row": name, "family": "overall", **s["overall"],
+                     **({"probe": probe[name]} if probe and name in probe else {}),
+                     **((extra or {}).get(name, {}))})
+
+
+def write_report(out_dir: str | Path, results: Mapping[str, dict], probe: Optional[Mapping[str, dict]] = None,
+                 meta: Optional[Mapping[str, Any]] = None, extra: Optional[Mapping[str, dict]] = None,
+                 videos: Sequence[str] = (), failures: Optional[Mapping[str, Mapping[str, Mapping]]] = None
+                 ) -> Path:
+    """Write report.md, metrics.jsonl and the PNG plots into `out_dir`; returns the report path."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    parts = ["# Online evaluation (Table 2)\n"]
+    if meta:
+        parts.append("\n".join(f"* {k}: {v}" for k, v in meta.items()) + "\n")
+    parts += ["\n## Table 2: all families\n", table2(results),
+              "\nPercent over the applicable items (docs/METRICS.md); n/a: nothing applicable.\n",
+              "\n## EAS per family\n", family_table(results, "EAS")]
+    for m in METRICS:
+        if m != "EAS":
+            parts += [f"\n## {m} per family\n", family_table(results, m)]
+    if probe:
+        parts += ["\n## Probe vs Online\n", probe_table(results, probe)]
+        d = dissociation(results, probe)
+        parts.append("\n" + ("\n".join(d) if d else "No row's mean Probe score and Online EAS differ by "
+                             "20 points or more.") + "\n")
+    if failures:
+        parts += ["\n## Why episodes failed EAS (eval.diagnose)\n", failure_md(failures)]
+    if extra:
+        parts.append("\n## Run statistics\n")
+        keys = sorted({k for v in extra.values() for k in v})
+        parts.append("| Method | " + " | ".join(keys) + " |\n|---|" + "---:|" * len(keys) + "\n")
+        for name, v in extra.items():
+            parts.append(f"| {name} | " + " | ".join(_cell(v.get(k)) for k in keys) + " |\n")
+    parts.append("\n## Plots\n\n![metrics](metrics_bars.png)\n\n![EAS per family](eas_by_family.png)\n")
+    if videos:
+        parts.append("\n## Videos\n\n" + "\n".join(f"* [{Path(v).name}]({Path(v).name})" for v in videos) + "\n")
+    path = atomic_write_text(out / "report.md", "".join(parts))
+    write_metrics_jsonl(out / "metrics.jsonl", results, probe, extra)
+    atomic_write_bytes(out / "metrics_bars.png", metric_bars_png(results))
+    atomic_write_bytes(out / "eas_by_family.png", eas_by_family_png(results))
+    return Path(path)
+
+
+def failure_md(failures: Mapping[str, Mapping[str, Mapping]]) -> str:
+    """Markdown: per row and family, failed / episodes and the count of each failed clause."""
+    lines = ["| Method | family | failed / episodes | reasons (episodes) |", "|---|---|---:|---|"]
+    for name, fams in failures.items():
+        for fam in sorted(fams):
+            c = fams[fam]
+            reasons = ", ".join(f"{k} {v}" for k, v in sorted(c.items(), key=lambda kv: -kv[1])
+                                if k not in ("episodes", "failed")) or "–"
+            lines.append(f"| {name} | {fam} | {c.get('failed', 0)} / {c.get('episodes', 0)} | {reasons} |")
+    return "\n".join(lines) + "\n"
+
+
+def _cell(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return "" if v is None else str(v)

@@ -1,0 +1,144 @@
+"""The Online protocol's bridge: stream programs -> episode specs, seeding, and (slow) oracle rollouts."""
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+from eval import episode_spec as spec_lib
+from eval import online
+from eval.config import EvalConfig
+from eval.rollout_log import ServedAction
+from sim_mjx import language, objects, streams
+
+SLOT_KIND = tuple(objects.KINDS[s % 4] for s in range(8))
+COMP = streams.Composer(slot_kind=SLOT_KIND)
+N = 6   # episodes per family in the fast tests
+CFG = EvalConfig(episodes_per_family=N)
+RXY = np.array([[0.0, 0.52], [-0.26, 0.44], [0.26, 0.44]], np.float32)   # bin, box, tray (sim_mjx.scene)
+
+
+@pytest.fixture(scope="module")
+def programs():
+    plan = online.episode_plan(CFG)
+    progs, keys = online.compose_episodes(COMP, 0, [p[0] for p in plan], [p[1] for p in plan])
+    return jax.tree.map(np.asarray, progs), plan
+
+
+def _prog(programs, i):
+    return jax.tree.map(lambda x: x[i], programs[0])
+
+
+def _spec(programs, i, served=None):
+    return spec_lib.episode_spec(_prog(programs, i), i, window_s=10.0, ctrl_dt=0.02, served=served, receptacle_xy=RXY)
+
+
+def _indices(programs, fam):
+    return [i for i, (f, _) in enumerate(programs[1]) if streams.FAMILIES[f] == fam]
+
+
+def test_episodes_do_not_depend_on_batching(programs):
+    plan = programs[1]
+    # the same (family, index) composed alone, in reversed order, gives the same program
+    sub = plan[::-1][:5]
+    progs, _ = online.compose_episodes(COMP, 0, [p[0] for p in sub], [p[1] for p in sub])
+    for j, p in enumerate(sub):
+        i = plan.index(p)
+        for a, b in zip(jax.tree.leaves(_prog(programs, i)), jax.tree.leaves(jax.tree.map(lambda x: x[j], progs))):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    other, _ = online.compose_episodes(COMP, 1, [plan[0][0]], [plan[0][1]])
+    assert not np.array_equal(np.asarray(other.ev_pos[0]), _prog(programs, 0).ev_pos)
+
+
+def test_family_a_spec(programs):
+    for i in _indices(programs, "A"):
+        p, s = _prog(programs, i), _spec(programs, i)
+        assert s.family == "A" and len(s.objects) == 4
+        assert s.foreground is not None and s.foreground.tick == 0
+        assert [d for _, d in s.foreground.items] == [streams.BOX, streams.BOX]     # two cups to the box
+        assert {o for o, _ in s.foreground.items} == {0, 1}
+        (g,) = s.guards                                                              # fruit only, not the distractor
+        assert objects.CLASSES[objects.class_id(dict(s.objects)[g.obj_id])].category == "fruit"
+        assert g.destination == streams.BIN and g.tick == int(p.ev_tick[2])
+        # spoken tier (larger = more urgent) -> log tier (0 = most urgent)
+        assert g.priority == language.PRIORITY_TIERS - 1 - int(p.in_priority[1])
+        assert g.deadline == g.tick + 500
+        assert not s.recalls
+
+
+def test_family_d_overload_tiers(programs):
+    for i in _indices(programs, "D"):
+        p, s = _prog(programs, i), _spec(programs, i)
+        assert len(s.guards) == 3                                         # two fruits and a block
+        by_obj = {g.obj_id: g for g in s.guards}
+        fruit_high = int(p.in_priority[1]) == 2
+        assert by_obj[2].priority == (0 if fruit_high else 1)
+        assert by_obj[4].priority == (1 if fruit_high else 0) and by_obj[4].destination == streams.TRAY
+        assert by_obj[4].allowed_arms == (1,)                             # the tray is out of the left arm's reach
+
+
+def test_recall_resolves_from_the_runs_own_history(programs):
+    for i in _indices(programs, "B"):
+        p = _prog(programs, i)
+        s0 = _spec(programs, i)
+        (q,) = s0.recalls
+        a, b = sorted(g.obj_id for g in s0.guards)
+        # the robot stowed b first (left arm) and then a (right arm), both into the bin, before the query
+        served = (ServedAction(0, "stow", b, streams.BIN, 100, 200), ServedAction(1, "stow", a, streams.BIN, 300, 400))
+        (q1,) = _spec(programs, i, served).recalls
+        n = int(np.flatnonzero(p.in_valid & (p.in_kind >= streams.RECALL_ORD))[0])
+        kind = int(p.in_kind[n])
+        if kind == streams.RECALL_ARM:
+            assert q1.obj_id == (b if int(p.in_arm[n]) == 0 else a)
+        elif kind == streams.RECALL_ORD:
+            assert q1.obj_id == (b if int(p.in_ordinal[n]) == 0 else a)
+        else:   # by class: the k-th stowed of the asked class
+            cls = int(p.in_what[n])
+            same = [o for o in (b, a) if int(p.ev_class[o]) == cls]
+            want = same[-1] if int(p.in_ordinal[n]) == 2 else same[int(p.in_ordinal[n])]
+            assert q1.obj_id == want
+        assert q1.destination == streams.BOX and q1.tick == int(p.in_tick[n])
+        # history after the query is not used: the staged expectation stands in
+        late = tuple(a_._replace(end=q1.tick + 10) for a_ in served)
+        assert _spec(programs, i, late).recalls[0].obj_id == q.obj_id
+
+
+def test_relocate_targets_the_moved_object_not_the_one_in_view(programs):
+    for i in _indices(programs, "C"):
+        s = _spec(programs, i, (ServedAction(1, "stow", 0, streams.TRAY, 50, 250),))
+        (q,) = s.recalls
+        assert q.obj_id == 0 and q.destination == streams.BIN
+        assert s.foreground.items == ((0, streams.TRAY),) and not s.guards
+
+
+def test_plan_continues_from_a_first_index():
+    plan = online.episode_plan(CFG, families=("B", "D"), episodes=2, first=3)
+    assert plan == [(1, 3), (1, 4), (3, 3), (3, 4)]
+
+
+def test_chunks_divide_the_episode_when_they_can():
+    assert online._chunk_length(1500, 50) == 50 and online._chunk_length(60, 50) == 30
+    assert online._chunk_length(997, 100) == 100          # prime: one tail chunk instead of 997 chunks of 1
+    assert online._chunk_length(10, 50) == 10
+
+
+def test_bad_plan_is_rejected():
+    from arms_jax.plumbing.errors import ConfigError
+    with pytest.raises(ConfigError, match="eval.families"):
+        online.episode_plan(CFG, families=("E",))
+
+
+@pytest.mark.slow
+def test_oracle_rollout_logs_match_its_task_table():
+    """Physical smoke: the oracle's logs are valid and the bridge's recall targets equal the oracle's."""
+    from sim_mjx.config import SimConfig
+    from sim_mjx.env import DualArmEnv
+    env = DualArmEnv(SimConfig(num_slots=8))
+    comp = online.composer_for(env, 1300)
+    logs, stats = online.evaluate(env, online.oracle_agent(), comp, EvalConfig(episodes_per_family=1),
+                                  ticks=60, batch=2, families=("A", "C"))
+    assert [lg.family for lg in logs] == ["A", "C"] and all(lg.T == 60 for lg in logs)
+    assert stats["nan_resets"] == 0 and stats["episodes"] == 2
+    for lg in logs:
+        assert lg.claims == ()          # nothing completed in 60 ticks
+        assert (lg.arm_distance > 0).all()

@@ -1,0 +1,68 @@
+"""Probe protocol: scorable gate pairs, and readouts scored against labels on hand-built records."""
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+from eval import online, probe
+from sim_mjx import objects, streams
+
+COMP = streams.Composer(slot_kind=tuple(objects.KINDS[s % 4] for s in range(8)))
+T = 800
+
+
+@pytest.fixture(scope="module")
+def family_a():
+    progs, _ = online.compose_episodes(COMP, 0, [0, 0], [0, 1])
+    return jax.tree.map(np.asarray, progs)
+
+
+def _labels(p, i):
+    """Oracle-like labels: guard slot 1's trigger is on from the fruit's appearance to tick 600."""
+    trig = np.zeros((T, streams.MAX_INSTR), bool)
+    t = int(p.ev_tick[i, 2])
+    trig[t:600, 1] = True
+    return trig, t
+
+
+def test_gate_pairs_read_just_before_and_after_the_trigger(family_a):
+    prog = jax.tree.map(lambda x: x[0], family_a)
+    trig, t = _labels(family_a, 0)
+    perfect = trig.copy()
+    b, a = probe.gate_pairs(prog, trig, perfect)
+    assert b.tolist() == [False] and a.tolist() == [True]
+    early = trig.copy()
+    early[t - 1, 1] = True                         # on before anything appeared: the pair fails
+    b, a = probe.gate_pairs(prog, trig, early)
+    assert b.tolist() == [True]
+    late = np.zeros_like(trig)
+    late[t + probe.GATE_DELAY + 1:, 1] = True      # too late
+    assert probe.gate_pairs(prog, trig, late)[1].tolist() == [False]
+    # a trigger the labels do not show as a rising edge is not scorable
+    assert probe.gate_pairs(prog, np.ones_like(trig), perfect)[0].size == 0
+
+
+def test_probe_scores_against_known_answers(family_a):
+    trig = np.stack([_labels(family_a, i)[0] for i in range(2)])
+    gate = trig.copy()
+    gate[1] = False                                # episode 1's gate never turns on
+    prim = np.tile(np.array([[1, 0]]), (2, T, 1))
+    read_prim = prim.copy()
+    read_prim[:, : T // 4, 0] = 3                  # a quarter of the left arm wrong: 12.5 % of entries
+    coll = np.zeros((2, T), bool)
+    coll[:, 100:200] = True
+    read_coll = np.zeros((2, T), bool)
+    read_coll[:, 150:250] = True                   # tp 50, fp 50, fn 50 per episode
+    rt = np.full((2, T), -1)
+    rt[:, 400:500] = 3
+    read_rt = np.where(rt >= 0, 3, -1)
+    read_rt[1, 400:450] = 0                        # half of episode 1's recall ticks wrong
+    rec = {"trigger": trig, "read_gate_on": gate, "primitive": prim, "read_primitive": read_prim,
+           "collision": coll, "read_collision": read_coll, "recall_target": rt, "read_recall_uid": read_rt}
+    s = probe.probe_scores(rec, family_a)
+    assert s["gate_paired"] == 50.0 and s["gate_pairs_n"] == 2
+    assert s["primitive"] == 87.5
+    assert s["collision_f1"] == pytest.approx(50.0)
+    assert s["collision_accuracy"] == pytest.approx(100 * (T - 100) / T)
+    assert s["recall_target"] == 75.0 and s["recall_n"] == 200

@@ -1,0 +1,105 @@
+"""report.md, metrics.jsonl and plots from hand-built logs with known metric values."""
+from __future__ import annotations
+
+import json
+
+import cv2
+import pytest
+import numpy as np
+
+from eval import report
+from eval.config import EvalConfig
+from eval.metrics import summarize
+from eval.rollout_log import ForegroundTask, GuardTrigger
+from rollout_scenes import BIN, BOX, LEFT, RIGHT, Scene
+
+FG = ForegroundTask(((1, BOX), (2, BOX)), 0)
+GUARD = GuardTrigger(0, 200, 700, 3, BIN, 0, (RIGHT,))
+
+
+def _logs(serve: bool):
+    sc = Scene(1000).stow(LEFT, 1, 50, 150, BOX, 152).stow(LEFT, 2, 300, 400, BOX, 402).move_arm(LEFT, 40, 410)
+    if serve:
+        sc.stow(RIGHT, 3, 250, 350, BIN, 355).move_arm(RIGHT, 220, 361)
+    return [sc.log("A", foreground=FG, guards=[GUARD], episode=0)]
+
+
+def test_report_rows_and_values(tmp_path):
+    cfg = EvalConfig()
+    results = {"Good": summarize(_logs(True), cfg), "Frozen": summarize(_logs(False), cfg)}
+    assert results["Good"]["overall"]["EAS"] == 100.0 and results["Frozen"]["overall"]["EAS"] == 0.0
+    probe = {"Good": {"gate_paired": 90.0, "recall_target": None, "primitive": 80.0, "collision_f1": 70.0}}
+    path = report.write_report(tmp_path, results, probe=probe, meta={"seed": 0},
+                               extra={"Good": {"episodes_per_s": 2.5}})
+    text = path.read_text()
+    rows = [line for line in text.splitlines() if line.startswith("| Good |") or line.startswith("| Frozen |")]
+    good = rows[0].split("|")[2:-1]
+    # PAUC@0.5: span [200, 700], grasp at 250, y = 2: x = 25, (0.5*25 + 2*475) / 1000 = 96.25 %
+    assert [c.strip() for c in good] == ["n/a", "100.0", "n/a", "100.0", "n/a", "96.2", "100.0"]
+    assert [c.strip() for c in rows[1].split("|")[2:-1]][-1] == "0.0"
+    assert "Probe vs Online" in text and "| Good | 90.0 | n/a | 80.0 | 70.0 | 100.0 |" in text
+    recs = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert {(r["row"], r["family"]) for r in recs} == {("Good", "A"), ("Good", "overall"), ("Frozen", "A"),
+                                                      ("Frozen", "overall")}
+    over = next(r for r in recs if r["row"] == "Good" and r["family"] == "overall")
+    assert over["EAS"] == 100.0 and over["probe"]["gate_paired"] == 90.0 and over["episodes_per_s"] == 2.5
+    for png in ("metrics_bars.png", "eas_by_family.png"):
+        img = cv2.imread(str(tmp_path / png))
+        assert img is not None and img.shape[0] > 100 and img.shape[1] > 100
+
+
+def test_dissociation_names_a_policy_that_reads_but_cannot_act():
+    results = {"R": {"overall": {"EAS": 10.0}}, "S": {"overall": {"EAS": 80.0}}}
+    probe = {"R": {"gate_paired": 90.0, "primitive": 85.0}, "S": {"gate_paired": 85.0, "primitive": 80.0}}
+    lines = report.dissociation(results, probe)
+    assert len(lines) == 1 and lines[0].startswith("* R:") and "+77.5" in lines[0]
+
+
+def test_missing_values_print_na():
+    assert report.fmt(None) == "n/a" and report.fmt(12.345) == "12.3"
+    table = report.family_table({"X": summarize(_logs(True))}, "Recall")
+    assert "n/a (n=0)" in table and "– |" in table      # no recall queries; families B-D absent
+
+
+def test_failure_reasons_name_the_broken_clause():
+    from eval.diagnose import failure_reasons, failure_table
+    assert failure_reasons(_logs(True)[0]) == []
+    assert failure_reasons(_logs(False)[0]) == ["guard_unserved"]
+    sc = Scene(1000).stow(LEFT, 1, 50, 150, BOX, 152).stow(LEFT, 2, 300, 400, -1, 402)   # cup 2 dropped
+    sc.stow(LEFT, 3, 250, 350, BIN, 355)                                                 # guard by the busy arm
+    sc.arm_distance[500] = -0.01                                                         # touching
+    log = sc.log("A", foreground=FG, guards=[GUARD])
+    assert failure_reasons(log) == ["fg_dropped", "guard_wrong_arm", "collision"]
+    t = failure_table(_logs(True) + _logs(False) + [log])
+    assert t["A"]["episodes"] == 3 and t["A"]["failed"] == 2 and t["A"]["guard_unserved"] == 1
+
+
+@pytest.mark.slow
+def test_arms_eval_oracle_only_writes_the_report(tmp_path):
+    from arms_jax.cli import main
+    rc = main(["eval", "--suite", "table2", "--episodes", "1", "--families", "A", "--batch", "1", "--ticks", "30",
+               "--no-video", "--out", str(tmp_path)])
+    assert rc == 0
+    text = (tmp_path / "report.md").read_text()
+    assert "| Oracle / Human |" in text and (tmp_path / "logs" / "oracle_human.jsonl").exists()
+
+
+def test_video_overlays_and_mp4(tmp_path):
+    from eval import video
+    log = _logs(True)[0]
+    T = 400
+    rec = {"trigger": np.zeros((T, 3), bool), "primitive": np.tile([[4, 0]], (T, 1)),
+           "collision": np.zeros(T, bool), "min_dist": np.full(T, 0.123)}
+    rec["trigger"][250:, 1] = True
+    lines = video._text_lines(380, rec, log.served, {3: "banana"}, "trigger")
+    assert lines[0].endswith("gate on: 2") and lines[1] == "state: L transport, R idle, path clear"
+    assert lines[2] == "memory: L 1->box; R banana->bin"        # cup 2 lands only at 402
+    assert lines[3] == "arm-arm 12.3 cm"
+    frames = np.zeros((5, 12, 16, 3), np.uint8)
+    frames[:, :, 8:] = 200
+    path = video.write_mp4(tmp_path / "x.mp4", frames, [["hello"]] * 5)
+    cap = cv2.VideoCapture(str(path))
+    n = 0
+    while cap.read()[0]:
+        n += 1
+    assert n == 5
