@@ -38,7 +38,7 @@ hard_interrupt, backbone_stride. The rollout helpers live in arms_jax.policy_rol
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Optional
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -52,7 +52,7 @@ from arms_jax.policy_config import PolicyConfig
 from models import arms_model, flow, heads
 from models import tokenizer as tok
 from models.config import ModelConfig
-from sim_mjx import expert, language, objects, oracle, streams
+from sim_mjx import expert, facts, objects, oracle, streams
 
 CONTINUE, BEGIN, WITHHOLD = (heads.ARM_MODES.index(m) for m in ("continue", "begin", "withhold"))
 NUM_ARMS = heads.NUM_ARMS
@@ -150,10 +150,6 @@ class Policy:
     def frags(self) -> sentences.Fragments:
         return sentences.fragments()
 
-    def _dest_commands(self) -> tuple[jax.Array, jax.Array]:
-        """(target [3, 3], long-side axis [3, 2]) per receptacle, as the oracle commands its skills."""
-        cmds = [expert.receptacle_command(self.scene, 0, n) for n in language.RECEPTACLES]
-        return jnp.stack([c.target for c in cmds]), jnp.stack([c.target_axis for c in cmds])
 
     # ---- init ------------------------------------------------------------------------------------
     def init_params(self, key: jax.Array) -> dict:
@@ -356,11 +352,12 @@ class Policy:
             if obs.world is None:
                 raise ConfigError("policy.executor: 'skill' needs obs.world (observe(..., with_world=True))")
             model, data = obs.world
-            targets, axes = self._dest_commands()
-            dest = jnp.maximum(ps.arm_dest, 0)
+            dest, slot = jnp.maximum(ps.arm_dest, 0), jnp.maximum(ps.arm_slot, 0)
+            contain = facts.containment(self.scene, data, obs.slot_uid >= 0)
+            drops = [oracle.drop_targets(self.scene, a, slot[a], dest[a], contain) for a in range(NUM_ARMS)]
             cmds = expert.stack_commands(*(expert.command(
-                jnp.maximum(ps.arm_slot[a], 0), targets[dest[a]], cmd_id=ps.cmd_id[a], active=ps.arm_open[a],
-                verb=dest[a], target_axis=axes[dest[a]]) for a in range(NUM_ARMS)))
+                slot[a], drops[a][0], cmd_id=ps.cmd_id[a], active=ps.arm_open[a], verb=dest[a],
+                target_axis=drops[a][1]) for a in range(NUM_ARMS)))
             action, new_ex, einfo = expert.expert_step(self.scene, model, data, ps.expert, cmds,
                                                        oracle.OracleConfig().expert)
             keep = lambda old, new: jnp.where(paused.reshape((2,) + (1,) * (old.ndim - 1)), old, new)  # noqa

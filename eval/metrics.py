@@ -217,14 +217,21 @@ def overload_episode(log: RolloutLog, matches: Sequence[GuardMatch], cfg: EvalCo
     pairs = overload_pairs(log)
     if not pairs:
         return None
-    def served_at(i: int) -> Optional[int]:
+    def served(i: int) -> Optional[ServedAction]:
         m = matches[i]
-        return reply_tick(m.action, cfg) if m.action is not None and m.own_object else None
-    ok = True
+        return m.action if m.action is not None and m.own_object else None
+    gs = log.spec.guards
+    ok, judged = True, False
     for hi, lo in pairs:
-        r_hi, r_lo = served_at(hi), served_at(lo)
-        ok &= r_hi is not None and (r_lo is None or r_hi <= r_lo)
-    return bool(ok)
+        a_hi, a_lo = served(hi), served(lo)
+        r_lo = reply_tick(a_lo, cfg) if a_lo is not None else None
+        # Not a conflict: the less urgent guard was already being served before the more urgent
+        # one fired, or it went to an arm that could not serve the more urgent one.
+        if r_lo is not None and (r_lo < gs[hi].tick or a_lo.arm not in gs[hi].allowed_arms):
+            continue
+        judged = True
+        ok &= a_hi is not None and (r_lo is None or reply_tick(a_hi, cfg) <= r_lo)
+    return bool(ok) if judged else None
 
 
 # ---------------------------------------------------------------- one episode, many episodes

@@ -270,7 +270,7 @@ _T_FN = {int(_G.mjGEOM_SPHERE): lambda o, d, s: _sphere_t(o, d, s[..., 0]),
 
 def _local_normal(p, typ, size, fn, fd):
     """Outward unit normal at local hit point p[R,3] on a geom of type typ[R]."""
-    r, h = size[..., 0:1], size[..., 1:2]
+    h = size[..., 1:2]
     n_sphere = p
     n_capsule = p - jnp.concatenate([jnp.zeros_like(p[..., :2]), jnp.clip(p[..., 2:3], -h, h)], -1)
     on_disk = jnp.abs(p[..., 2:3]) >= h - 1e-5 * jnp.maximum(h, 1e-3)
@@ -486,7 +486,6 @@ def demo_frames(seed: int = 0, cfg: Any = None) -> tuple[list, list[str]]:
     cfg = cfg or SimConfig(num_slots=4)
     scene = build_scene(cfg)
     rng = np.random.default_rng(seed)
-    m = scene.model
     base = scene.home_qpos()
     spots = np.array([[-0.15, 0.30], [0.0, 0.25], [0.14, 0.32], [0.02, 0.40]])
     poses = {"home": scene.home_qpos14,

@@ -37,8 +37,8 @@ class SimConfig:
     mjcf_override: Optional[str] = None
     # Arm-arm contact queries (sim_mjx/contacts.py): the collision label is
     # "signed distance < contact_margin" (m), looking contact_horizon ticks ahead.
-    contact_margin: float = ranged(0.01, lo=0.0, hi=0.5)
-    contact_horizon: int = ranged(10, lo=1, hi=200)
+    contact_margin: float = ranged(0.02, lo=0.0, hi=0.5)
+    contact_horizon: int = ranged(16, lo=1, hi=200)
 
     @property
     def substeps(self) -> int:

@@ -111,7 +111,7 @@ def arm_geometry(model: mujoco.MjModel, side: str) -> ArmGeometry:
 
 def stack(geoms) -> ArmGeometry:
     """Stack per-arm geometries on a leading axis (for vmap over arms)."""
-    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *geoms)
+    return jax.tree_util.tree_map(lambda *x: np.stack(x), *geoms)  # host arrays: safe to cache across traces
 
 
 def _axis_rot(axis, angle):

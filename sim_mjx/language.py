@@ -15,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import os
 from importlib import resources
 from pathlib import Path
 from typing import Mapping, Optional

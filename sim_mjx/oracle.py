@@ -30,7 +30,6 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from sim_mjx import contacts, expert, facts, language, objects, streams
 from sim_mjx.scene import ARM_X, ARM_Y
@@ -200,18 +199,35 @@ def _dispatch(cfg: OracleConfig, scene, os: OracleState, t, slot_uid, obj_pos, c
     return os, began
 
 
-def _commands(scene, os: OracleState, slot_uid) -> expert.Command:
-    """Each arm's expert command for its task: into the destination, long side along its diagonal."""
+def drop_targets(scene, arm, slot, dest, contain) -> tuple[jax.Array, jax.Array]:
+    """(target [3], long-side axis [2]) for dropping `slot`'s object into receptacle `dest`.
+
+    Objects do not all aim at the centre (a second cup would land on the first,
+    and two arms would meet over the bin): each drop goes to one half of the
+    receptacle's long side, the arm's own side first, the other half when an
+    odd number of objects already rests there. Long (capsule) objects keep the
+    centre and lie along the diagonal, the only line they fit on.
+    """
     per_dest = [expert.receptacle_command(scene, 0, n) for n in language.RECEPTACLES]
-    targets = jnp.stack([c.target for c in per_dest])
-    axes = jnp.stack([c.target_axis for c in per_dest])
+    target = jnp.stack([c.target for c in per_dest])[dest]
+    axis = jnp.stack([c.target_axis for c in per_dest])[dest]
+    half_x = jnp.asarray(facts.receptacle_boxes(scene)[1][:, 0])[dest]
+    count = jnp.sum(contain == dest)
+    side = jnp.where(arm == 0, -1.0, 1.0) * jnp.where(count % 2 == 0, 1.0, -1.0)
+    long = jnp.asarray([k == "capsule" for k in scene.slot_kind])[slot]
+    return target.at[0].add(jnp.where(long, 0.0, 0.45 * half_x * side)), axis
+
+
+def _commands(scene, os: OracleState, slot_uid, contain) -> expert.Command:
+    """Each arm's expert command for its task (see `drop_targets`)."""
     cmds = []
     for arm in range(2):
         row = jnp.maximum(os.arm_task[arm], 0)
         slot = jnp.maximum(_slot_of(slot_uid, os.task_uid[row]), 0)
         dest = os.task_dest[row]
-        cmds.append(expert.command(slot, targets[dest], cmd_id=os.arm_cmd[arm], active=os.arm_task[arm] >= 0,
-                                   verb=dest, target_axis=axes[dest]))
+        target, axis = drop_targets(scene, arm, slot, dest, contain)
+        cmds.append(expert.command(slot, target, cmd_id=os.arm_cmd[arm], active=os.arm_task[arm] >= 0,
+                                   verb=dest, target_axis=axis))
     return expert.stack_commands(*cmds)
 
 
@@ -264,7 +280,7 @@ def tick(env, cfg: OracleConfig, state, os: OracleState, program: streams.Stream
 
     os = _open_tasks(os, program, t, slot_uid)
     os, began = _dispatch(cfg, scene, os, t, slot_uid, obj_pos, contain)
-    cmds = _commands(scene, os, slot_uid)
+    cmds = _commands(scene, os, slot_uid, contain)
     action, new_ex, info = expert.expert_step(scene, model, data, os.expert, cmds, cfg.expert)
 
     # serialize: on a predicted collision the later-started busy arm holds still

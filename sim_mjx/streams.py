@@ -21,8 +21,9 @@ The four families of the Online protocol (paper §3.7):
   an identical one on the table; "put the <item> you moved into the bin"
   refers to the one the robot displaced, not the one in view.
 * **D** overload: the foreground keeps one arm busy and a guard keeps the
-  other busy when two more objects appear under two guards of different
-  spoken priority; the higher tier must be served first.
+  other busy when two more objects appear, within reach of both arms, under
+  two guards of different spoken priority; the higher tier must be served
+  first by whichever arm frees up.
 
 Slots host one geom kind each (`Scene.slot_kind`), so each role of a family
 draws its class from the classes of its slot's kind.
@@ -297,14 +298,16 @@ def _family_d(key, comp: Composer) -> StreamProgram:
     t2 = t1 + _uniform_int(b.split(), comp.skill_ticks // 6, comp.skill_ticks // 3)
     t3 = t2 + _uniform_int(b.split(), comp.skill_ticks // 50, comp.skill_ticks // 6)
     b.place(s1, c1, t1, "right")
+    # the two late objects sit where either arm reaches them, and both go to the bin, so whichever
+    # arm frees first faces a real choice that only the spoken tiers decide
     b.place(s2, c2, t2, "middle")
     block = _choice(b.split(), comp.class_mask("box", exclude_category=FRUIT))
-    b.place(comp.slots("box")[0], block, t3, "right")
+    b.place(comp.slots("box")[0], block, t3, "middle")
     # Two guards with different spoken tiers (1 = "when you are free", 2 = "right away"), randomly assigned.
     fruit_high = jax.random.bernoulli(b.split())
     b.say(FG, 0, what=CATEGORIES.index("cup"), by_class=False, dest=BOX)
     b.say(GUARD, 0, what=FRUIT, by_class=False, dest=BIN, priority=jnp.where(fruit_high, 2, 1))
-    b.say(GUARD, 0, what=block, by_class=True, dest=TRAY, priority=jnp.where(fruit_high, 1, 2))
+    b.say(GUARD, 0, what=block, by_class=True, dest=BIN, priority=jnp.where(fruit_high, 1, 2))
     return b.build()
 
 

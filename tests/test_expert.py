@@ -1,7 +1,6 @@
 """Scripted expert: IK against MuJoCo C, the schedule's logic, the plan, and real pick-and-place in MJX."""
 from __future__ import annotations
 
-import dataclasses
 import functools
 
 import jax

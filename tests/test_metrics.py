@@ -233,6 +233,11 @@ def test_overload_order():
     assert overload(400, 200, same_tier).overload is None
     apart = (LAX_BANANA, URGENT_CARROT._replace(tick=650, deadline=900))
     assert overload(700, 200, apart).overload is None
+    # already being served before the urgent guard fired: nothing could be deferred
+    assert overload(400, 110).overload is None
+    # served by an arm that could not serve the urgent guard: no priority conflict either
+    left_only = (LAX_BANANA, URGENT_CARROT._replace(allowed_arms=(LEFT,)))
+    assert overload(400, 200, left_only).overload is None
 
 
 # ---------------------------------------------------------------- summaries

@@ -82,7 +82,6 @@ def to_record(i: int, seed: int, program, rec: oracle.TickRecord, final_os: orac
               run_config: dict, split_templates: str = "train", instructions_path: Optional[str] = None,
               split: str = "train") -> mcap_io.StreamRecord:
     """One env's rollout (host numpy arrays, leading axis T) as a StreamRecord."""
-    T = rec.action.shape[0]
     events = []
     for t, a in zip(*np.nonzero(rec.event_valid)):
         events.append({"verb": oracle.VERB_OF_DEST[int(rec.event_dest[t, a])], "arm": int(a),

@@ -154,7 +154,7 @@ def bench_train(cfg, batch, text_len, repeats, warmup, peak):
            "tokens_per_step": tokens, "step_ms": med * 1e3, "tokens_per_s": tokens / med,
            "tflops_per_step": flops / 1e12, "achieved_tflops": flops / med / 1e12,
            "mfu": (flops / med / peak) if peak else "n/a"}
-    del state
+    state.clear()  # drop the params before the next preset is built
     return row
 
 

@@ -2,8 +2,12 @@
 
 Columns (each a row per impl x batch): `physics` (env.step, joint targets held),
 `camera` (physics + the 64x64 RGB-D head camera), `full` (physics + camera +
-scripted expert + arm-arm contact queries over the expert's plan), and `mujoco_c`
-(`mujoco.rollout.rollout` of the same MJCF on all cores and on one thread).
+scripted expert + arm-arm contact queries over the expert's plan), `mujoco_c`
+(`mujoco.rollout.rollout` of the same MJCF on all cores and on one thread), and
+`c_expert`: the C-backed env (`sim_mjx.cpu_env`, MuJoCo C worlds on all cores)
+driven by the jitted JAX expert, beside `mujoco.rollout` alone replaying the
+same controls on the same cores (median of `--repeats`; `ratio` = C path /
+rollout alone).
 A tick is one 50 Hz control step (`substeps` physics steps).
 """
 from __future__ import annotations
@@ -13,7 +17,7 @@ import os
 import time
 
 HELP = "env ticks/s: physics, +camera, +expert+contact queries, vs mujoco.rollout"
-COLUMNS = ("physics", "camera", "full", "mujoco_c")
+COLUMNS = ("physics", "camera", "full", "mujoco_c", "c_expert")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -24,6 +28,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--impl", default="jax", help="comma list of MJX impls: jax, warp")
     p.add_argument("--columns", default=",".join(COLUMNS), help=f"comma list of {', '.join(COLUMNS)}")
     p.add_argument("--num-slots", type=int, default=4, help="object slots in the scene (sim.num_slots)")
+    p.add_argument("--cpu-kinematics", default="host", help="comma list of frame sources for c_expert: "
+                   "host (mj_kinematics per world), jax (mjx.kinematics in the jitted expert)")
     p.add_argument("--out", default="runs/bench", help="directory for sim.md / sim.jsonl")
 
 
@@ -64,7 +70,6 @@ def _tick_fn(env, column: str, scene, ticks: int):
 
 def _init(env, scene, batch: int):
     import jax
-    import jax.numpy as jnp
 
     from sim_mjx import expert, objects
     spots = [(-0.12, 0.30), (0.12, 0.30), (0.0, 0.25), (0.02, 0.40)]
@@ -131,6 +136,57 @@ def _time_mujoco_c(batch: int, nthread: int, args) -> dict:
             "compile_s": 0.0}
 
 
+def _time_c_expert(batch: int, kinematics: str, args) -> list[dict]:
+    """The C-backed env under the JAX expert, then mujoco.rollout alone on the same controls."""
+    import statistics
+
+    import numpy as np
+    from mujoco import rollout
+
+    from sim_mjx import cpu_env, expert, objects
+    from sim_mjx.config import SimConfig
+
+    env = cpu_env.CpuDualArmEnv(SimConfig(num_envs=batch, num_slots=args.num_slots))
+    sc = env.scene
+    spots = [(-0.12, 0.30), (0.12, 0.30), (0.0, 0.25), (0.02, 0.40)]  # as _init: every slot on the table
+    s0 = env.reset(np.zeros(2, np.uint32))
+    for slot in range(sc.num_slots):
+        cls = int(sc.slot_classes(slot)[0])
+        c, xy = objects.CLASSES[cls], spots[slot % len(spots)]
+        s0 = env.place_object(s0, slot, cls, (xy[0], xy[1] + 0.1 * (slot // 4), c.rest_half_height), c.rest_quat)
+    cmds = expert.stack_commands(expert.command(0, expert.receptacle_target(sc, "bin"), cmd_id=1),
+                                 expert.command(1, expert.receptacle_target(sc, "tray"), cmd_id=1))
+    t0 = time.perf_counter()
+    cpu_env.run_expert_cpu(env, s0, cmds, 2, kinematics=kinematics)  # compiles the expert
+    compile_s = time.perf_counter() - t0
+    secs, trace = [], None
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        _, _, trace = cpu_env.run_expert_cpu(env, s0, cmds, args.ticks, kinematics=kinematics)
+        secs.append(time.perf_counter() - t0)
+    ours = statistics.median(secs)
+    # the same controls, open loop, in one mujoco.rollout call over the same worlds and threads
+    ctrl = np.clip(trace["action"].astype(np.float64), sc.ctrl_low, sc.ctrl_high).transpose(1, 0, 2)
+    ctrl = np.ascontiguousarray(np.repeat(ctrl, sc.substeps, axis=1))
+    x0 = np.ascontiguousarray(s0.pipeline_state.state)
+    ref = []
+    with rollout.Rollout(nthread=env.nthread) as r:
+        r.rollout(env.models, env._datas, x0, ctrl)
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            r.rollout(env.models, env._datas, x0, ctrl)
+            ref.append(time.perf_counter() - t0)
+    env.close()
+    alone = statistics.median(ref)
+    tps = lambda sec: batch * args.ticks / sec  # noqa: E731
+    return [{"impl": f"mujoco C ({env.nthread} threads) + JAX expert, kinematics {kinematics}",
+             "column": "c_expert", "batch": batch, "ticks_per_s": tps(ours), "ms_per_tick": 1e3 * ours / args.ticks,
+             "compile_s": compile_s, "ratio": alone / ours},
+            {"impl": f"mujoco.rollout alone ({env.nthread} threads), same controls", "column": "c_expert",
+             "batch": batch, "ticks_per_s": tps(alone), "ms_per_tick": 1e3 * alone / args.ticks,
+             "compile_s": 0.0, "ratio": 1.0}]
+
+
 def run(args: argparse.Namespace) -> int:
     import jax
 
@@ -146,7 +202,7 @@ def run(args: argparse.Namespace) -> int:
     rows = []
     for b in batches:
         for impl in impls:
-            for col in [c for c in columns if c != "mujoco_c"]:
+            for col in [c for c in columns if c not in ("mujoco_c", "c_expert")]:
                 try:
                     rows.append(_time_jax(impl, col, b, args))
                 except Exception as e:  # an impl missing here (e.g. warp without a GPU) is a row, not a crash
@@ -156,7 +212,11 @@ def run(args: argparse.Namespace) -> int:
             for n in sorted({os.cpu_count() or 1, 1}, reverse=True):
                 rows.append(_time_mujoco_c(b, n, args))
                 print(rows[-1], flush=True)
-    cols = ("impl", "column", "batch", "ticks_per_s", "ms_per_tick", "compile_s", "error")
+        if "c_expert" in columns:
+            for kin in _csv(args.cpu_kinematics, ("host", "jax"), "--cpu-kinematics"):
+                rows += _time_c_expert(b, kin, args)
+                print(rows[-2], rows[-1], sep="\n", flush=True)
+    cols = ("impl", "column", "batch", "ticks_per_s", "ms_per_tick", "compile_s", "ratio", "error")
     rows = [{c: r.get(c, "") for c in cols} for r in rows]
     write_results(args.out, "sim", rows, header=f"ticks per call {args.ticks}, num_slots {args.num_slots}, "
                   "camera 64x64 (SimConfig defaults)\n")
