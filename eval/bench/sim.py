@@ -6,8 +6,8 @@ scripted expert + arm-arm contact queries over the expert's plan), `mujoco_c`
 (`mujoco.rollout.rollout` of the same MJCF on all cores and on one thread), and
 `c_expert`: the C-backed env (`sim_mjx.cpu_env`, MuJoCo C worlds on all cores)
 driven by the jitted JAX expert, beside `mujoco.rollout` alone replaying the
-same controls on the same cores (median of `--repeats`; `ratio` = C path /
-rollout alone).
+same controls on the same cores (the two interleaved, median of `--repeats`;
+`ratio` = median over repeats of C path ticks/s / rollout-alone ticks/s).
 A tick is one 50 Hz control step (`substeps` physics steps).
 """
 from __future__ import annotations
@@ -159,29 +159,28 @@ def _time_c_expert(batch: int, kinematics: str, args) -> list[dict]:
     t0 = time.perf_counter()
     cpu_env.run_expert_cpu(env, s0, cmds, 2, kinematics=kinematics)  # compiles the expert
     compile_s = time.perf_counter() - t0
-    secs, trace = [], None
-    for _ in range(args.repeats):
-        t0 = time.perf_counter()
-        _, _, trace = cpu_env.run_expert_cpu(env, s0, cmds, args.ticks, kinematics=kinematics)
-        secs.append(time.perf_counter() - t0)
-    ours = statistics.median(secs)
+    _, _, trace = cpu_env.run_expert_cpu(env, s0, cmds, args.ticks, kinematics=kinematics)
     # the same controls, open loop, in one mujoco.rollout call over the same worlds and threads
     ctrl = np.clip(trace["action"].astype(np.float64), sc.ctrl_low, sc.ctrl_high).transpose(1, 0, 2)
     ctrl = np.ascontiguousarray(np.repeat(ctrl, sc.substeps, axis=1))
     x0 = np.ascontiguousarray(s0.pipeline_state.state)
-    ref = []
+    secs, ref = [], []
     with rollout.Rollout(nthread=env.nthread) as r:
         r.rollout(env.models, env._datas, x0, ctrl)
-        for _ in range(args.repeats):
+        for _ in range(args.repeats):  # interleaved, so a shared machine's load drift hits both alike
+            t0 = time.perf_counter()
+            cpu_env.run_expert_cpu(env, s0, cmds, args.ticks, kinematics=kinematics)
+            secs.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
             r.rollout(env.models, env._datas, x0, ctrl)
             ref.append(time.perf_counter() - t0)
     env.close()
-    alone = statistics.median(ref)
+    ours, alone = statistics.median(secs), statistics.median(ref)
+    ratio = statistics.median([a / o for a, o in zip(ref, secs)])
     tps = lambda sec: batch * args.ticks / sec  # noqa: E731
     return [{"impl": f"mujoco C ({env.nthread} threads) + JAX expert, kinematics {kinematics}",
              "column": "c_expert", "batch": batch, "ticks_per_s": tps(ours), "ms_per_tick": 1e3 * ours / args.ticks,
-             "compile_s": compile_s, "ratio": alone / ours},
+             "compile_s": compile_s, "ratio": ratio},
             {"impl": f"mujoco.rollout alone ({env.nthread} threads), same controls", "column": "c_expert",
              "batch": batch, "ticks_per_s": tps(alone), "ms_per_tick": 1e3 * alone / args.ticks,
              "compile_s": 0.0, "ratio": 1.0}]
