@@ -98,7 +98,7 @@ def arm_geometry(model: mujoco.MjModel, side: str) -> ArmGeometry:
     if not np.allclose(site_pos[1:], 0, atol=1e-9):
         raise SimError(f"arm IK: expected site '{side}/ee' on the gripper axis, got offset {site_pos}")
     jnt = [model.body_jntadr[b] for b in bodies]
-    f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    f = lambda x: np.asarray(x, np.float32)  # host constants: safe to cache across traces  # noqa: E731
     return ArmGeometry(
         base_pos=f(model.body_pos[base]), base_rot=f(_quat_mat(model.body_quat[base])),
         body_pos=f(pos), body_rot=f(rot), axis=f(axis),

@@ -42,9 +42,9 @@ def test_cli_trains_end_to_end(data, tmp_path):
     val = [r for r in recs if r["split"] == "val"]
     assert [r["step"] for r in train] == [1, 2, 3, 4, 5, 6] and [r["step"] for r in val] == [2, 4, 6]
     for r in train:
-        for k in ("total", "flow", "gate", "primitive", "collision", "retrieval", "mode", "lr", "steps_per_s"):
+        for k in ("total", "flow", "gate", "primitive", "collision", "mode", "slot", "dest", "lr", "steps_per_s"):
             assert np.isfinite(r[k]), (k, r)
-    assert max(r["retrieval"] for r in train) > 0 and train[0]["mode"] > 0  # the fixture's labels supervise them
+    assert max(r["slot"] for r in train) > 0 and train[0]["mode"] > 0  # the fixture's labels supervise them
     assert checkpoint.steps(run / "checkpoints") == [2, 4, 6]
     ck = checkpoint.restore(run / "checkpoints")
     assert ck.config["train"]["steps"] == 6 and set(ck.norm_stats) == {"action", "proprio"}

@@ -16,12 +16,10 @@ from jax.sharding import PartitionSpec as P
 from arms_jax.plumbing import mesh as mesh_lib
 from tests.train_fixtures import make_dataset, tiny_cfg
 from train import batch as B
-from train import optim
 from train import step as step_lib
 from train.data import Loader
 from train.loop import dataset_stats
 from train import dataset as ds
-from models import arms_model
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -45,12 +43,13 @@ def setup(data, devices, fsdp, batch, min_bytes=step_lib.FSDP_MIN_BYTES):
     mesh = mesh_lib.make_mesh(fsdp, devices)
     with Loader(data, cfg.data, batch_size=batch, seed=3) as loader:
         batches = [next(loader) for _ in range(3)]
-        tables = B.make_tables(loader.vocab, cfg.data.history, cfg.policy)
-    opt = optim.make_optimizer(cfg.train)
-    state = step_lib.init_state(arms_model.init(jax.random.PRNGKey(0), cfg.model), opt)
+        tables = B.make_tables(loader.vocab, cfg.policy, cfg.model, B.num_slots_of(loader.spec()))
+    stats = dataset_stats(data, ds.load_index(data), 1000)
+    opt = step_lib.make_optimizer(cfg.train)
+    state = step_lib.init_state(B.init_params(tables, jax.random.PRNGKey(0), stats["action"]), opt)
     steps = step_lib.make_steps(cfg.model, cfg.train, tables, mesh, state, min_bytes=min_bytes)
     state = step_lib.shard_state(state, mesh, min_bytes)
-    norm = step_lib.put_norm(dataset_stats(data, ds.load_index(data), 1000), mesh)
+    norm = step_lib.put_norm(stats, mesh)
     return steps, state, norm, batches
 
 

@@ -1,222 +1,239 @@
-"""A loader batch (train/data.py) -> the model's inputs and the supervision targets.
+"""A loader batch (train/data.py) -> the ARMS policy's own inputs, teacher-forced, and the targets.
 
-Everything here is per sample (no batch axis; the train step vmaps it) and runs
-inside `jit`: the loader has already tokenized the instructions, and the only
-host work is `make_tables`, which pre-tokenizes the words the in-jit sentences
-use (`arms_jax.sentences.Fragments`).
+Training reads exactly what the policy reads at evaluation: each sample becomes an
+`arms_jax.observation.PolicyObs` and an `arms_jax.policy.PolicyState`, and the
+policy's own `perceive` and `context` build the prefix (image tokens, object
+tokens pooled by the seg mask + recall pointer, instructions, fired-gate
+segment, embodied-state sentence, memory sentence). Nothing here renders a
+sentence itself, so a trained checkpoint matches the policy by construction.
 
-The prefix the backbone reads is one `arms_jax.context.Context`:
+Teacher forcing (what the labels replace, per sample at tick t):
+    gate       on = labels.trigger & spoken guards (Teacher.use_gate)
+    state      primitive / collision = labels.primitive / labels.collision (Teacher.use_state)
+    memory     the loader's K newest completed self-actions up to and including t, written
+               oldest first with `memory.write_many` (the policy writes the same events as
+               they happen; the two agree whenever a stream has at most K events before t)
+    recall     the newest spoken recall instruction is the pending query (served once
+               labels.recall_target is -1); the pointer comes from the policy's exact retrieval
 
-    image   vision tokens of the camera slots (slot 0 = the frame at t, then older
-            frames; unused slots masked)                                  [Ncam*P]
-    instr   the active instructions, I slots of L tokens                  [I*L]
-    state   the embodied-state sentence, built from the labels at t
-            (teacher forcing; a policy builds it from the state head)     [S]
-    memory  "<memory>" + the newest C = min(data.history,
-            policy.memory_capacity) completed self-actions, oldest first,
-            one "; left arm stow banana" entry each                       [1 + C*E]
+Instruction tokens: the loader encodes "<bos>text<eos>"; the policy encodes
+"<bos><tag>text<eos>" (arms_jax.observation.instruction_table, tag by kind).
+`instruction_tokens` inserts the tag in jit (text cut one byte earlier when it
+fills the slot), which equals the policy's encoding for ASCII text.
 
-Actions and proprio are normalised with the dataset's quantile statistics
-(train/normalize.py: [q01, q99] -> [-1, 1]); the model's chunk is the first
-`model.action_horizon` ticks of the loader's `data.horizon`.
+Everything is per sample (no batch axis; the loss vmaps it). Actions are
+normalised with the dataset's quantiles ([q01, q99] -> [-1, 1], train/normalize.py),
+the same map the policy inverts with params["action_q01"/"action_q99"]; proprio
+stays raw, as the policy reads it.
 """
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping, Optional
+from typing import Any, Mapping
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from arms_jax import context as ctx
-from arms_jax import sentences
-from arms_jax.plumbing.errors import ConfigError
+from arms_jax import memory as memory_lib
+from arms_jax import observation
+from arms_jax.plumbing.errors import ConfigError, DataError
+from arms_jax.policy import NUM_INSTR, Policy, PolicyState
 from models import tokenizer as tok
-from models import heads
 from models.config import ModelConfig
+from sim_mjx import objects, oracle
 from train import normalize
+from train.data import KIND_IDS, QUERY_FIELDS
 
-GUARD_KIND, RECALL_KIND = 1, 2   # train.data.KIND_IDS
 NORM_KEYS = ("action", "proprio")
-DROPPABLE = (ctx.SEG_STATE, ctx.SEG_MEMORY)   # segments context dropout may remove
+NORMALISED = ("action",)                         # what the model sees normalised (proprio: raw, as the policy)
+DROPPABLE = (ctx.SEG_STATE, ctx.SEG_MEMORY)      # segments context dropout may remove
+FROZEN = ("action_q01", "action_q99")            # set from the dataset, never trained
+# loader kind id (train.data.KIND_IDS) -> the tag the policy's instruction encoding puts after BOS
+_TAG_OF_KIND = {KIND_IDS["foreground"]: tok.INSTR, KIND_IDS["guard"]: tok.GUARD, KIND_IDS["recall"]: tok.RECALL}
+assert set(_TAG_OF_KIND.values()) == {tok.special(t) for t in observation.KIND_TAG.values()}
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Tables:
-    """Static pieces of the in-jit sentences for one dataset vocabulary (hashed by identity).
+    """Static pieces of one training setup (hashed by identity).
 
-    history: fragments "; ", arm names, " <verb>" per loader verb id, " <class>" per loader class id.
-    state: `arms_jax.sentences.fragments()` (the embodied-state sentence).
-    entry_len: tokens of one memory entry; memory_items: C entries in the memory segment.
-    state_len: tokens of the state sentence. drop_kinds: segments always removed (policy ablations).
-    memory_mode: `policy.memory_mode` (what the memory keeps; see arms_jax.memory).
+    policy: the Policy whose context is trained (executor "flow": training needs no scene).
+    verb_map / class_map: loader vocabulary id -> the memory's verb (oracle.VERB_OF_DEST index)
+    and class (objects.CLASS_NAMES index), -1 when the name is unknown to the policy.
     """
-    history: sentences.Fragments
-    state: sentences.Fragments
-    entry_len: int
-    memory_items: int
-    state_len: int
-    drop_kinds: tuple[int, ...]
-    memory_mode: str
+    policy: Policy
+    verb_map: np.ndarray
+    class_map: np.ndarray
 
 
-def _history_fragments(verbs: list[str], classes: list[str]) -> sentences.Fragments:
-    pieces = [("", np.zeros(0, np.int32))]
-    pieces += [(n, tok.encode_fragment(t)) for n, t in (("sep", "; "), ("arm:0", "left arm"),
-                                                         ("arm:1", "right arm"), ("arm:-1", "an arm"))]
-    pieces += [(f"verb:{i}", tok.encode_fragment(" " + v)) for i, v in enumerate(verbs)]
-    pieces += [(f"class:{i}", tok.encode_fragment(" " + c.replace("_", " "))) for i, c in enumerate(classes)]
-    width = max(len(p) for _, p in pieces)
-    ids = np.zeros((len(pieces), width), np.int32)
-    for r, (_, p) in enumerate(pieces):
-        ids[r, :len(p)] = p
-    return sentences.Fragments(ids=ids, lens=np.array([len(p) for _, p in pieces], np.int32),
-                               rows={n: r for r, (n, _) in enumerate(pieces)}, classes=tuple(classes),
-                               verbs=tuple(verbs), primitives=tuple(heads.PRIMITIVES))
+def _vocab_map(names: Mapping[str, int], known: tuple[str, ...]) -> np.ndarray:
+    out = np.full((max(names.values(), default=-1) + 1,), -1, np.int32)
+    for name, i in names.items():
+        out[i] = known.index(name) if name in known else -1
+    return out
 
 
-def make_tables(vocab: Mapping[str, Mapping[str, int]], history: int, policy: Any) -> Tables:
-    """Tables for a loader's `vocab` ({"verb": {name: id}, "obj_class": {name: id}}), its
-    `data.history` K and a `policy` config section."""
-    verbs = [v for v, _ in sorted(vocab["verb"].items(), key=lambda kv: kv[1])] or ["acted"]
-    classes = [c for c, _ in sorted(vocab["obj_class"].items(), key=lambda kv: kv[1])] or ["object"]
-    hist = _history_fragments(verbs, classes)
-    longest = lambda kind: max(int(hist.lens[r]) for n, r in hist.rows.items() if n.startswith(kind))  # noqa: E731
-    entry_len = int(hist.lens[hist.row("sep")]) + longest("arm:") + longest("verb:") + longest("class:")
-    state = sentences.fragments()
-    return Tables(history=hist, state=state, entry_len=entry_len,
-                  memory_items=min(int(history), int(policy.memory_capacity)),
-                  state_len=min(int(policy.state_sentence_len), sentences.state_sentence_max_len(state)),
-                  drop_kinds=ctx.policy_ablation(policy.memory_mode, policy.embodied_state),
-                  memory_mode=policy.memory_mode)
+def num_slots_of(spec: Mapping[str, Any]) -> int:
+    """S from a loader spec (labels.slot_obj [B, S]); DataError when the dataset lacks what the policy reads."""
+    if "seg" not in spec or "slot_obj" not in spec["labels"]:
+        raise DataError("dataset: expected segmentation masks and labels.slot_obj (a dataset made by "
+                        "`arms data build`); the policy's object tokens need both")
+    return int(spec["labels"]["slot_obj"][0][-1])
+
+
+def make_tables(vocab: Mapping[str, Mapping[str, int]], policy_cfg: Any, model_cfg: ModelConfig,
+                num_slots: int) -> Tables:
+    """Tables for a loader's `vocab`, the run's policy and model sections and S object slots."""
+    pol = Policy(dataclasses.replace(policy_cfg, executor="flow"), model_cfg, int(num_slots))
+    return Tables(policy=pol, verb_map=_vocab_map(vocab["verb"], oracle.VERB_OF_DEST),
+                  class_map=_vocab_map(vocab["obj_class"], objects.CLASS_NAMES))
+
+
+def init_params(tables: Tables, key: jax.Array, action_stats: Any) -> dict:
+    """`Policy.init_params` with the action quantiles set from the dataset (NormStats of "action")."""
+    p = tables.policy.init_params(key)
+    return {**p, "action_q01": jnp.asarray(action_stats.q01, jnp.float32),
+            "action_q99": jnp.asarray(action_stats.q99, jnp.float32)}
 
 
 def check_shapes(spec: Mapping[str, Any], mcfg: ModelConfig) -> None:
-    """ConfigError unless a loader's batch `spec` fits the model config."""
+    """ConfigError / DataError unless a loader's batch `spec` fits the model config and the policy."""
     horizon = spec["action"][0][1]
     if horizon < mcfg.action_horizon:
         raise ConfigError(f"data.horizon: expected >= model.action_horizon ({mcfg.action_horizon}), got {horizon}")
-    frames = spec["rgb"][0][1]
-    if frames > mcfg.num_cameras:
-        raise ConfigError(f"data.frames: expected <= model.num_cameras ({mcfg.num_cameras}) "
-                          f"(each frame fills a camera slot), got {frames}")
     if spec["proprio"][0][-1] != mcfg.action_dim or spec["action"][0][-1] != mcfg.action_dim:
         raise ConfigError(f"model.action_dim: expected {spec['action'][0][-1]} (the dataset's joints), "
                           f"got {mcfg.action_dim}")
+    trig = spec["labels"].get("trigger")
+    if trig is not None and trig[0][-1] != NUM_INSTR:
+        raise DataError(f"labels.trigger: expected one entry per instruction slot ({NUM_INSTR}), got {trig[0][-1]}")
+    missing = [n for n in ("trigger", "primitive", "collision", "arm_mode", "arm_slot", "arm_dest")
+               if n not in spec["labels"]]
+    if missing:
+        raise DataError(f"dataset labels: expected {', '.join(missing)} (a dataset made by `arms data build`)")
+    num_slots_of(spec)
 
 
 # ----------------------------------------------------------------------------- inputs
 
 def normalize_sample(s: dict, norm: Mapping[str, normalize.NormStats]) -> dict:
-    """Actions and proprio to the quantile-normalised range (other fields untouched)."""
+    """Actions to the quantile-normalised range (other fields untouched)."""
     out = dict(s)
-    for k in NORM_KEYS:
+    for k in NORMALISED:
         out[k] = normalize.normalize(s[k].astype(jnp.float32), norm[k])
     return out
 
 
-def camera_images(mcfg: ModelConfig, rgb: jax.Array, frame_mask: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Frames u8[F, h, w, 3] (oldest first) -> (images [Ncam, S, S, 3], cam_mask bool[Ncam]).
-
-    Slot 0 is the newest frame; frames are resized (bilinear) when h, w != model.image_size.
-    """
-    frames = rgb[::-1]
-    fmask = frame_mask[::-1] | (jnp.arange(frames.shape[0]) == 0)  # the frame at t always exists
-    S = mcfg.image_size
-    if frames.shape[1:3] != (S, S):
-        frames = jax.image.resize(frames.astype(jnp.float32), (frames.shape[0], S, S, 3), "bilinear")
-        frames = jnp.clip(frames, 0.0, 255.0) / 127.5 - 1.0
-    pad = mcfg.num_cameras - frames.shape[0]
-    images = jnp.concatenate([frames, jnp.zeros((pad, S, S, 3), frames.dtype)])
-    return images, jnp.concatenate([fmask, jnp.zeros((pad,), bool)])
+def _pad_slots(x: jax.Array, fill: Any) -> jax.Array:
+    """[I, ...] -> [NUM_INSTR, ...]: the loader's slots are program slots (< NUM_INSTR), so slots past
+    the policy's are always empty and fewer are padded empty."""
+    x = x[:NUM_INSTR]
+    pad = NUM_INSTR - x.shape[0]
+    return x if pad == 0 else jnp.concatenate([x, jnp.full((pad,) + x.shape[1:], fill, x.dtype)])
 
 
-def memory_entries(tables: Tables, s: dict, key: jax.Array) -> dict[str, jax.Array]:
-    """The newest C completed self-actions as text: tokens [C, E], mask [C, E], valid [C],
-    time [C] (seconds before t; None when the memory mode drops ticks), obj_id [C]."""
-    C, frags = tables.memory_items, tables.history
-    pick = lambda f: s[f"hist_{f}"][-C:]  # noqa: E731  (newest last)
-    verb, arm, cls, obj, tick, valid = (pick(f) for f in ("verb", "arm", "obj_class", "obj_id", "tick", "valid"))
-    mode = tables.memory_mode
-    if mode == "no_agent_tags":
-        arm = jnp.full_like(arm, -1)
-    if mode == "no_temporal_order":  # slot positions must not tell the order either
-        perm = jax.random.permutation(key, C)
-        verb, arm, cls, obj, tick, valid = (x[perm] for x in (verb, arm, cls, obj, tick, valid))
-    arm_row = jnp.where(arm == 0, frags.row("arm:0"), jnp.where(arm == 1, frags.row("arm:1"), frags.row("arm:-1")))
-    verb_row = jnp.where((verb >= 0) & (verb < len(frags.verbs)), frags.row("verb:0") + verb, 0)
-    cls_row = jnp.where((cls >= 0) & (cls < len(frags.classes)), frags.row("class:0") + cls, 0)
-    pieces = jnp.stack([jnp.full_like(verb, frags.row("sep")), arm_row, verb_row, cls_row], -1)
-    ids, mask = jax.vmap(lambda p: sentences.assemble(frags, p, tables.entry_len))(pieces)
-    mask = mask & valid[:, None]
-    time = None
-    if mode == "full":
-        time = jnp.where(valid, (s["tick"] - tick).astype(jnp.float32) / 50.0, 0.0)  # 50 Hz ticks -> s
-    return {"tokens": jnp.where(mask, ids, tok.PAD), "mask": mask, "valid": valid, "time": time, "obj_id": obj}
+def instruction_tokens(s: dict) -> tuple[jax.Array, jax.Array]:
+    """The loader's "<bos>text<eos>" rows -> the policy's "<bos><tag>text<eos>" (ids [N, L], mask [N, L]),
+    PAD and masked where no instruction is spoken."""
+    ids, valid, kind = s["instr_ids"], s["instr_valid"], s["instr_kind"]
+    L = ids.shape[-1]
+    tag = jnp.zeros_like(kind)
+    for k, t in _TAG_OF_KIND.items():
+        tag = jnp.where(kind == k, t, tag)
+    shifted = jnp.concatenate([ids[:, :1], tag[:, None], ids[:, 1:L - 1]], axis=1)
+    full = ids[:, L - 1] != tok.PAD                      # the text filled the slot: the tag costs its last byte
+    shifted = shifted.at[:, L - 1].set(jnp.where(full, tok.EOS, shifted[:, L - 1]))
+    mask = (shifted != tok.PAD) & valid[:, None]
+    ids = jnp.where(mask, shifted, tok.PAD).astype(jnp.int32)
+    return _pad_slots(ids, tok.PAD), _pad_slots(mask, False)
 
 
-def state_tokens(tables: Tables, labels: Mapping[str, jax.Array]) -> tuple[jax.Array, jax.Array]:
-    """The embodied-state sentence of the labelled primitives / collision (masked if unlabelled)."""
-    if "primitive" not in labels:
-        return jnp.zeros((tables.state_len,), jnp.int32), jnp.zeros((tables.state_len,), bool)
-    collision = labels.get("collision", jnp.zeros((), bool))
-    return sentences.state_sentence(tables.state, labels["primitive"], jnp.full((2,), -1, jnp.int32),
-                                    collision, tables.state_len)
+def instruction_queries(s: dict) -> memory_lib.Query:
+    """Each slot's recall query (fields [N]), active only where spoken."""
+    f = {qf: _pad_slots(s[name], default) for name, (qf, default) in QUERY_FIELDS.items()}
+    f["active"] = f["active"] & _pad_slots(s["instr_valid"], False)
+    return memory_lib.Query(**f)
+
+
+def _map(table: np.ndarray, ids: jax.Array) -> jax.Array:
+    t = jnp.asarray(table if len(table) else np.full((1,), -1, np.int32))
+    return jnp.where((ids >= 0) & (ids < len(t)), t[jnp.clip(ids, 0, len(t) - 1)], -1)
+
+
+def policy_inputs(tables: Tables, s: dict, key: jax.Array) -> tuple[PolicyState, observation.PolicyObs]:
+    """One loader sample -> (PolicyState before the tick, PolicyObs at tick t), teacher-forced as the
+    module docstring says. Fields: rgb / seg are the newest frame."""
+    pol = tables.policy
+    lab = s["labels"]
+    ids, mask = instruction_tokens(s)
+    spoken = _pad_slots(s["instr_valid"], False)
+    new = spoken & (_pad_slots(s["instr_age"], -1) == 0)
+    q = instruction_queries(s)
+    none2 = jnp.full((2,), -1, jnp.int32)
+    teach = observation.Teacher(
+        use_gate=jnp.asarray(True), trigger=lab["trigger"].astype(bool), use_state=jnp.asarray(True),
+        primitive=lab["primitive"].astype(jnp.int32), collision=lab["collision"].astype(bool),
+        use_decision=jnp.asarray(False), mode=jnp.zeros((2,), jnp.int32), slot=none2, dest=none2)
+    obs = observation.PolicyObs(
+        rgb=s["rgb"][-1], seg=s["seg"][-1].astype(jnp.int32), proprio=s["proprio"].astype(jnp.float32),
+        t=s["tick"].astype(jnp.int32), slot_uid=lab["slot_obj"].astype(jnp.int32), instr_ids=ids,
+        instr_mask=mask, instr_spoken=spoken, instr_new=new, instr_query=q,
+        done_valid=jnp.zeros((2,), bool), done_uid=none2, done_class=none2, done_dest=none2, teacher=teach)
+
+    ps = pol.init_state(key, jnp.zeros((14,), jnp.float32))
+    verb = _map(tables.verb_map, s["hist_verb"])
+    mem = memory_lib.write_many(ps.memory, verb, s["hist_arm"], s["hist_obj_id"],
+                                _map(tables.class_map, s["hist_obj_class"]), s["hist_tick"],
+                                enable=s["hist_valid"] & (verb >= 0))
+    # the pending recall: the newest spoken one (ties: the highest slot, as perceive picks)
+    age = _pad_slots(s["instr_age"], -1)
+    order = jnp.where(q.active, age * (NUM_INSTR + 1) - jnp.arange(NUM_INSTR), jnp.iinfo(jnp.int32).max)
+    recall_slot = jnp.where(q.active.any(), jnp.argmin(order), -1).astype(jnp.int32)
+    ps = dataclasses.replace(ps, memory=mem, recall_slot=recall_slot,
+                             recall_served=lab["recall_target"] < 0 if "recall_target" in lab else jnp.ones((), bool))
+    return ps, obs
 
 
 def drop_vector(tables: Tables, key: jax.Array, p: float) -> jax.Array:
     """bool[NUM_SEG]: the policy's fixed ablations, plus each DROPPABLE kind with probability p."""
+    pc = tables.policy.policy_cfg
     drop = jnp.zeros((ctx.NUM_SEG,), bool)
-    if tables.drop_kinds:
-        drop = drop.at[jnp.array(tables.drop_kinds)].set(True)
+    fixed = ctx.policy_ablation(pc.memory_mode, pc.embodied_state)
+    if fixed:
+        drop = drop.at[jnp.array(fixed)].set(True)
     if p > 0:
         u = jax.random.uniform(key, (len(DROPPABLE),))
         drop = drop.at[jnp.array(DROPPABLE)].set(drop[jnp.array(DROPPABLE)] | (u < p))
     return drop
 
 
-def build_context(tables: Tables, vis: jax.Array, vmask: jax.Array, s: dict, mem: Optional[dict],
-                  drop: jax.Array) -> ctx.Context:
-    """The prefix as one Context (segments listed in the module docstring)."""
-    segs = [ctx.embed_segment(vis, vmask, ctx.SEG_IMAGE),
-            ctx.instruction_segment(s["instr_ids"], s["instr_mask"] & s["instr_valid"][:, None])]
-    ids, mask = state_tokens(tables, s["labels"])
-    segs.append(ctx.Segment(tokens=ids, embeds=None, mask=mask, seg_id=ctx.SEG_STATE))
-    if mem is not None:
-        head = jnp.array([tok.MEMORY], jnp.int32)
-        segs.append(ctx.Segment(tokens=jnp.concatenate([head, mem["tokens"].reshape(-1)]), embeds=None,
-                                mask=jnp.concatenate([jnp.ones((1,), bool), mem["mask"].reshape(-1)]),
-                                seg_id=ctx.SEG_MEMORY))
-    return ctx.build(segs, ablate=drop)
+def ablate(c: ctx.Context, drop: jax.Array) -> ctx.Context:
+    """Remove the segment kinds `drop` (bool[NUM_SEG]) from a built context, by the rule of
+    `arms_jax.context.build`: positions stay, become PAD / zero / masked (equals building with them removed)."""
+    gone = drop[c.segment_ids]
+    return ctx.Context(tokens=jnp.where(gone, tok.PAD, c.tokens), embeds=jnp.where(gone[:, None], 0, c.embeds),
+                       mask=c.mask & ~gone, segment_ids=c.segment_ids, use_embed=c.use_embed & ~gone)
+
+
+def policy_forward(tables: Tables, params: dict, s: dict, key: jax.Array, drop: jax.Array
+                   ) -> tuple[ctx.Context, int, dict, observation.PolicyObs]:
+    """Teacher-forced `perceive` + `context` (with `drop` applied): (context, object-token offset,
+    percept dict, obs)."""
+    ps, obs = policy_inputs(tables, s, key)
+    ps, p = tables.policy.perceive(params, ps, obs)
+    c, obj_start = tables.policy.context(params, ps, obs, p)
+    return ablate(c, drop), obj_start, p, obs
 
 
 # ----------------------------------------------------------------------------- targets
 
-def recall_query(s: dict) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """The newest active recall instruction: (tokens [L], mask [L], present bool)."""
-    is_recall = s["instr_valid"] & (s["instr_kind"] == RECALL_KIND)
-    slot = jnp.argmax(jnp.where(is_recall, jnp.arange(is_recall.shape[0]), -1))
-    return s["instr_ids"][slot], s["instr_mask"][slot], is_recall.any()
-
-
-def retrieval_target(s: dict, mem: dict) -> tuple[jax.Array, jax.Array]:
-    """(entry index, weight): the newest memory entry holding `labels.recall_target` (an object id)."""
-    target = s["labels"].get("recall_target")
-    if target is None:
-        return jnp.zeros((), jnp.int32), jnp.zeros((), jnp.float32)
-    hit = mem["valid"] & (mem["obj_id"] == target) & (target >= 0)
-    idx = jnp.argmax(jnp.where(hit, jnp.arange(hit.shape[0]), -1)).astype(jnp.int32)
-    return idx, hit.any().astype(jnp.float32)
-
-
-def gate_targets(s: dict) -> tuple[jax.Array, jax.Array]:
-    """Per instruction slot: (trigger label [I], weight [I]); weight 1 on active guards with a known id."""
-    trigger = s["labels"].get("trigger")
-    I = s["instr_valid"].shape[0]
-    if trigger is None:
-        return jnp.zeros((I,)), jnp.zeros((I,))
-    g = s["instr_guard"]
-    ok = s["instr_valid"] & (s["instr_kind"] == GUARD_KIND) & (g >= 0) & (g < trigger.shape[-1])
-    label = trigger[jnp.clip(g, 0, trigger.shape[-1] - 1)].astype(jnp.float32)
-    return label, ok.astype(jnp.float32)
+def slot_target(lab: Mapping[str, jax.Array], slot_uid: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Per arm: (the policy's slot choice index [2]: labels.arm_slot, or S = "none" (decision.slot_of_choice),
+    weight [2]: 0 where the label is unknown or names an empty slot)."""
+    s = slot_uid.shape[0]
+    a = lab["arm_slot"].astype(jnp.int32)
+    known = lab["arm_mode"] >= 0 if "arm_mode" in lab else jnp.ones((2,), bool)
+    ok = (a < 0) | ((a < s) & (slot_uid[jnp.clip(a, 0, s - 1)] >= 0))
+    return jnp.where(a >= 0, jnp.clip(a, 0, s - 1), s), (known & ok).astype(jnp.float32)

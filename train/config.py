@@ -65,13 +65,17 @@ class TrainConfig:
     checkpoint_every: int = ranged(1000, lo=1)
     keep_checkpoints: int = ranged(3, lo=1)
     # Loss weights (train/loss.py): flow matching on the action chunk, trigger-gate BCE,
-    # per-arm primitive CE, collision BCE, memory-retrieval CE, per-arm mode CE.
+    # per-arm primitive CE, collision BCE, per-arm mode CE, per-arm target-slot CE and
+    # destination CE (the policy's decision heads).
     w_flow: float = ranged(1.0, lo=0.0)
     w_gate: float = ranged(0.5, lo=0.0)
     w_primitive: float = ranged(0.5, lo=0.0)
     w_collision: float = ranged(0.5, lo=0.0)
+    # No loss term reads it: the policy's memory retrieval is exact (kept so older run configs load).
     w_retrieval: float = ranged(0.5, lo=0.0)
     w_mode: float = ranged(0.5, lo=0.0)
+    w_slot: float = ranged(0.5, lo=0.0)
+    w_dest: float = ranged(0.5, lo=0.0)
     # Per sample, each droppable context segment (state, memory) is removed with this
     # probability, so one model can be evaluated with those segments ablated.
     context_dropout: float = ranged(0.1, lo=0.0, hi=1.0)

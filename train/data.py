@@ -34,6 +34,10 @@ from train import mcap_io
 from train.config import DataConfig
 
 KIND_IDS = {k: i for i, k in enumerate(mcap_io.INSTRUCTION_KINDS)}  # foreground 0, guard 1, recall 2
+# Per-slot recall query fields (arms_jax.memory.Query, as arms_jax.observation.parse_queries reads the
+# stream program): batch field name -> (Query field, default for slots without a query).
+QUERY_FIELDS = {"instr_q_verb": ("verb", -1), "instr_q_class": ("obj_class", -1), "instr_q_arm": ("arm", -1),
+                "instr_q_k": ("k", -1), "instr_q_from_last": ("from_last", False), "instr_q_active": ("active", False)}
 
 
 # ---------------------------------------------------------------- text encoding
@@ -79,6 +83,24 @@ class _Stream:
     ev: np.ndarray                # i32[E, 5] (verb, arm, obj_id, obj_class, tick), sorted by tick
     instr_slot: np.ndarray        # i32[N] fixed instruction slot (-1: assign newest-first)
     seg: Optional[np.ndarray] = None  # i16[T, H, W] segmentation codes, if the dataset has them
+    query: Optional[dict[str, np.ndarray]] = None  # QUERY_FIELDS name -> [N] per instruction, if known
+
+
+def _queries(meta: dict, instr: list[dict]) -> Optional[dict[str, np.ndarray]]:
+    """Each instruction's recall query from the stream program in `meta` (None without a program or
+    program slots): the policy parses the same query from the same program at evaluation."""
+    prog = meta.get("program")
+    if not prog or not instr or any(int(d.get("slot", -1)) < 0 for d in instr):
+        return None
+    from arms_jax.observation import parse_queries
+    from sim_mjx import streams
+    try:
+        program = streams.StreamProgram(**{k: np.asarray(prog[k]) for k in streams.StreamProgram._fields})
+    except (KeyError, TypeError) as e:
+        raise DataError(f"meta.program: expected the fields of sim_mjx.streams.StreamProgram ({e})") from None
+    q = parse_queries(program)
+    slots = np.array([int(d["slot"]) for d in instr])
+    return {name: np.asarray(getattr(q, f))[slots] for name, (f, _) in QUERY_FIELDS.items()}
 
 
 def _prepare(path: Path, entry: dict, index: int, cfg: DataConfig, vocab: dict[str, dict[str, int]],
@@ -105,7 +127,8 @@ def _prepare(path: Path, entry: dict, index: int, cfg: DataConfig, vocab: dict[s
         instr_guard=np.array([int(d.get("guard_id", -1)) for d in instr], np.int32),
         instr_ids=np.stack([e[0] for e in enc]) if enc else np.zeros((0, L), np.int32),
         instr_mask=np.stack([e[1] for e in enc]) if enc else np.zeros((0, L), bool),
-        ev=ev, instr_slot=np.array([int(d.get("slot", -1)) for d in instr], np.int32), seg=sh.seg)
+        ev=ev, instr_slot=np.array([int(d.get("slot", -1)) for d in instr], np.int32), seg=sh.seg,
+        query=_queries(sh.meta, instr))
 
 
 def decode_frames(jpegs: list[bytes]) -> np.ndarray:
@@ -131,7 +154,10 @@ class Loader:
         (newest last; verb / class ids index `vocab`),
       tick i32[B], stream i32[B] (index into `stream_ids`), valid bool[B] (False: padding
         of a final partial batch when `epochs` is finite),
-      seg i16[B,F,H_img,W_img] segmentation codes (only when every stream has them).
+      seg i16[B,F,H_img,W_img] segmentation codes (only when every stream has them),
+      instr_q_verb, instr_q_class, instr_q_arm, instr_q_k i32[B,I], instr_q_from_last,
+        instr_q_active bool[B,I]: each slot's recall query (arms_jax.memory.Query fields, parsed
+        from the stream program; -1 / False where the program is unknown or the slot holds none).
     Instructions that carry a `slot` field (the stream composer's instruction index,
     which per-instruction labels such as `trigger` are indexed by) go to that slot.
     Otherwise slot 0 holds the latest foreground instruction issued at or before t and
@@ -189,6 +215,8 @@ class Loader:
         for f in ("verb", "arm", "obj_id", "obj_class", "tick"):
             out[f"hist_{f}"] = ((B, K), i32)
         out["hist_valid"] = ((B, K), b)
+        for name, (_, default) in QUERY_FIELDS.items():
+            out[name] = ((B, I), b if isinstance(default, bool) else i32)
         if self.has_seg:
             out["seg"] = ((B, c.frames, *self.image_shape[:2]), np.dtype(np.int16))
         return out
@@ -335,7 +363,7 @@ class Loader:
         out = {k: np.zeros(*v) for k, v in spec.items() if k not in ("labels", "rgb")}
         out["labels"] = {n: np.zeros(*v) for n, v in spec["labels"].items()}
         for k in ("instr_kind", "instr_guard", "hist_verb", "hist_arm", "hist_obj_id", "hist_obj_class",
-                  "hist_tick"):
+                  "hist_tick", *(n for n, (_, d) in QUERY_FIELDS.items() if d == -1)):
             out[k][:] = -1
         jpegs: list[bytes] = []
         H, I, K = c.horizon, c.max_instructions, c.history
@@ -376,6 +404,9 @@ class Loader:
                 out["instr_kind"][b, slot] = s.instr_kind[j]
                 out["instr_guard"][b, slot] = s.instr_guard[j]
                 out["instr_age"][b, slot] = t - s.instr_tick[j]
+                if s.query is not None:
+                    for name in QUERY_FIELDS:
+                        out[name][b, slot] = s.query[name][j]
             if K:
                 n_done = int(np.searchsorted(s.ev[:, 4], t, side="right"))
                 past = s.ev[max(0, n_done - K):n_done]

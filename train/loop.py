@@ -42,7 +42,6 @@ from arms_jax.plumbing.errors import ArmsError, CheckpointError, ConfigError, Da
 from arms_jax.plumbing.metrics_log import JsonlWriter, read_jsonl
 from arms_jax.plumbing.progress import bar
 from arms_jax.plumbing.rundir import atomic_write_json, atomic_write_text
-from models import arms_model
 from train import batch as B
 from train import dataset as ds
 from train import mcap_io, normalize, optim
@@ -184,13 +183,16 @@ def train(cfg: config_lib.RunConfig, data_dir: str | Path, run_dir: str | Path, 
     mesh = mesh_lib.make_mesh(tcfg.fsdp, devices)
     mesh_lib.check_batch(micro_batch, mesh, "train.batch_size / train.grad_accum")
     probe = Loader(data_dir, cfg.data, batch_size=micro_batch, split="train")
-    B.check_shapes(probe.spec(), mcfg)
-    tables = B.make_tables(probe.vocab, cfg.data.history, cfg.policy)
+    spec = probe.spec()
+    B.check_shapes(spec, mcfg)
+    tables = B.make_tables(probe.vocab, cfg.policy, mcfg, B.num_slots_of(spec))
     probe.close()
 
-    opt = optim.make_optimizer(tcfg)
-    fresh = lambda: step_lib.init_state(arms_model.init(jax.random.PRNGKey(tcfg.seed), mcfg), opt)  # noqa: E731
-    shape = jax.eval_shape(fresh)
+    opt = step_lib.make_optimizer(tcfg)
+    # The policy's params tree, its action quantiles set from the dataset (frozen: train.batch.FROZEN).
+    fresh = lambda st: step_lib.init_state(B.init_params(tables, jax.random.PRNGKey(tcfg.seed), st), opt)  # noqa: E731
+    unit = normalize.NormStats(*(np.full(14, v, np.float32) for v in (0.0, 1.0, -1.0, 1.0)))
+    shape = jax.eval_shape(fresh, unit)
     shardings = step_lib.state_shardings(shape, mesh)
     steps = step_lib.make_steps(mcfg, tcfg, tables, mesh, shape)
     last_ckpt: Optional[Path] = None
@@ -201,8 +203,8 @@ def train(cfg: config_lib.RunConfig, data_dir: str | Path, run_dir: str | Path, 
         stats = normalize.stats_from_json(ck.norm_stats)
         _truncate_metrics(run_dir / METRICS, ck.step)
     else:
-        state = jax.jit(fresh, out_shardings=shardings)()
         stats = dataset_stats(data_dir, index, cfg.data.norm_reservoir)
+        state = jax.jit(fresh, out_shardings=shardings)(stats["action"])
     stats_json = normalize.stats_to_json(stats)
     atomic_write_json(run_dir / "norm_stats.json", stats_json)
     norm = step_lib.put_norm(stats, mesh)

@@ -1,34 +1,41 @@
-"""The training loss: flow matching on the dual-arm chunk plus the context modules' heads.
+"""The training loss of the ARMS policy: flow matching on the dual-arm chunk plus every head the policy reads.
 
-    total = w_flow * flow + w_gate * gate + w_primitive * primitive
-          + w_collision * collision + w_retrieval * retrieval + w_mode * mode
+    total = w_flow * flow + w_gate * gate + w_primitive * primitive + w_collision * collision
+          + w_mode * mode + w_slot * slot + w_dest * dest
 
-Each term is a mean over the batch entries that carry its label (a sample
-whose label is unknown, or a padding sample of a final partial batch, adds
-nothing): flow = MSE between predicted and target velocity over the valid
-ticks and real action dims (models.arms_model.flow_loss); gate = BCE of each
-active guard's trigger logit vs `labels.trigger[guard_id]`; primitive = CE over
-the 8 primitives per arm (`labels.primitive` [2]); collision = BCE
-(`labels.collision`); retrieval = CE over the memory entries, the target being
-the newest entry holding the object `labels.recall_target` (samples with an
-active recall instruction whose target is in memory); mode = CE over
-continue/begin/withhold per arm (`labels.arm_mode` [2], -1 unknown; datasets
-without that label leave it at 0 weight).
+The params are the policy's own tree (`Policy.init_params`: "model", "decision",
+"action_q01", "action_q99"; the quantiles are frozen, see train.batch.FROZEN).
+Per sample, `train.batch.policy_forward` runs the policy's teacher-forced
+`perceive` and `context`; the prefix is embedded exactly as `Policy.decide` does
+and one joint forward gives the flow loss and the prefix outputs the mode head
+(models.arms_model.mode_logits) and the decision heads
+(arms_jax.decision.decision_logits) read.
+
+Each term is a mean over the batch entries that carry its label (a padding
+sample of a final partial batch adds nothing): flow = MSE between predicted and
+target velocity over the valid ticks and real action dims; gate = BCE of each
+spoken guard's logit vs `labels.trigger[slot]`; primitive = CE over the 8
+primitives per arm; collision = BCE; mode = CE over continue/begin/withhold per
+arm (`labels.arm_mode`, -1 unknown); slot = CE over the policy's S + 1 target
+choices per arm (`labels.arm_slot`, -1 = the "none" choice; a label naming an
+empty slot is skipped); dest = CE over the receptacles per arm, only where the
+arm has a task (`labels.arm_dest` >= 0). The primitive / collision terms are 0
+with `policy.embodied_state = false` (the policy does not run that head).
+
+There is no retrieval term: the policy's memory retrieval is exact
+(arms_jax.memory.retrieve) and nothing learned reads memory at inference.
 
 Ablations, and where they act:
   inference-time (one trained model serves them all): w/o memory
     (`policy.memory_mode = none`: the memory segment is removed) and w/o
     embodied-state head (`policy.embodied_state = false`: the state segment is
     removed). `train.context_dropout = p` removes each of these segments per
-    sample with probability p during training, so the model has seen its
-    context without them; removal keeps every shape (arms_jax.context.build).
+    sample with probability p (the same drop vector `arms_jax.context.build`
+    applies), so the model has seen its context without them.
     The hard-interrupt ablation is a control scheme and needs no training.
-  train-time (train a model per setting, set at training as at evaluation):
-    memory w/o agent-causal tags (`no_agent_tags`: arms unnamed, no times) and
-    memory w/o temporal order (`no_temporal_order`: no times, entries shuffled)
-    change what the memory *contains*, so the batch builder renders the memory
-    entries that way too. Setting `policy.memory_mode = none` or
-    `embodied_state = false` at training drops the segment for every sample.
+  train-time: memory w/o agent-causal tags and w/o temporal order change what
+    the memory *contains*; the training memory is initialised in the policy's
+    mode, so it holds (and renders) what the policy's would.
 """
 from __future__ import annotations
 
@@ -37,11 +44,11 @@ from typing import Any, Mapping
 import jax
 import jax.numpy as jnp
 
+from arms_jax import decision
 from models import arms_model, heads
-from models.config import ModelConfig
 from train import batch as B
 
-TERMS = ("flow", "gate", "primitive", "collision", "retrieval", "mode")
+TERMS = ("flow", "gate", "primitive", "collision", "mode", "slot", "dest")
 
 
 def weights_of(train_cfg: Any) -> dict[str, float]:
@@ -49,68 +56,67 @@ def weights_of(train_cfg: Any) -> dict[str, float]:
     return {t: float(getattr(train_cfg, f"w_{t}")) for t in TERMS}
 
 
-def sample_terms(params: Any, mcfg: ModelConfig, tables: B.Tables, key: jax.Array, s: dict,
+def _ce(logits: jax.Array, label: jax.Array, ok: jax.Array, valid: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(sum of CE over the entries with ok, their count) for per-arm logits [2, C] and labels [2]."""
+    w = ok.astype(jnp.float32) * valid
+    ce = heads.softmax_xent(logits, jnp.clip(label, 0, logits.shape[-1] - 1))
+    return (ce * w).sum(), w.sum()
+
+
+def sample_terms(params: dict, tables: B.Tables, key: jax.Array, s: dict,
                  dropout: float) -> dict[str, tuple[jax.Array, jax.Array]]:
     """One (normalised) sample -> {term: (summed loss, weight)} (float32 scalars).
 
     A term's batch value is sum(loss) / sum(weight) over the batch.
     """
-    k_flow, k_drop, k_mem = jax.random.split(key, 3)
+    pol = tables.policy
+    mc = pol.model_cfg
+    mp = params["model"]
+    k_flow, k_drop, k_state = jax.random.split(key, 3)
     valid = s["valid"].astype(jnp.float32)
-    images, cam_mask = B.camera_images(mcfg, s["rgb"], s["frame_mask"])
-    vis, vmask = arms_model.encode_images(params, mcfg, images, cam_mask)
-    mem = B.memory_entries(tables, s, k_mem) if tables.memory_items else None
-    c = B.build_context(tables, vis, vmask, s, mem, B.drop_vector(tables, k_drop, dropout))
-    tok_emb = arms_model.embed_tokens(params, mcfg, c.tokens)
-    prefix = jnp.where(c.use_embed[:, None], c.embeds.astype(tok_emb.dtype), tok_emb)
+    lab = s["labels"]
+    c, obj_start, p, obs = B.policy_forward(tables, params, s, k_state, B.drop_vector(tables, k_drop, dropout))
+    x = jnp.where(c.use_embed[:, None], c.embeds.astype(mc.compute_dtype), arms_model.embed_tokens(mp, mc, c.tokens))
 
-    H = mcfg.action_horizon
+    H = mc.action_horizon
     act_valid = s["action_mask"][:H]
-    flow, aux = arms_model.flow_loss(params, mcfg, k_flow, prefix, c.mask, s["action"][:H], act_valid)
+    flow, aux = arms_model.flow_loss(mp, mc, k_flow, x, c.mask, s["action"][:H], act_valid)
     w_flow = valid * act_valid.any()
     out = {"flow": (flow * w_flow, w_flow)}
 
-    label, w = B.gate_targets(s)
-    logits = arms_model.gate_logits(params, mcfg, vis, vmask, s["instr_ids"], s["instr_mask"])
-    w = w * valid
-    out["gate"] = ((heads.sigmoid_xent(logits, label) * w).sum(), w.sum())
+    w = p["guard"].astype(jnp.float32) * valid
+    out["gate"] = ((heads.sigmoid_xent(p["gate_logit"], lab["trigger"].astype(jnp.float32)) * w).sum(), w.sum())
 
-    labels = s["labels"]
-    st = arms_model.state_logits(params, mcfg, vis, vmask, s["proprio"])
-    if "primitive" in labels:
-        prim = labels["primitive"]
-        w = ((prim >= 0) & (prim < len(heads.PRIMITIVES))).astype(jnp.float32) * valid
-        ce = heads.softmax_xent(st["primitive"], jnp.clip(prim, 0, len(heads.PRIMITIVES) - 1))
-        out["primitive"] = ((ce * w).sum(), w.sum())
-    if "collision" in labels:
-        out["collision"] = (heads.sigmoid_xent(st["collision"], labels["collision"]) * valid, valid)
+    if pol.policy_cfg.embodied_state:
+        prim = lab["primitive"]
+        out["primitive"] = _ce(p["primitive_logits"], prim, (prim >= 0) & (prim < len(heads.PRIMITIVES)), valid)
+        out["collision"] = (heads.sigmoid_xent(p["collision_logit"], lab["collision"].astype(jnp.float32)) * valid,
+                            valid)
 
-    if mem is not None:
-        q_ids, q_mask, has_query = B.recall_query(s)
-        target, w = B.retrieval_target(s, mem)
-        w = w * has_query * valid
-        r = arms_model.retrieval_logits(params, mcfg, q_ids, q_mask, mem["tokens"], mem["mask"], mem["valid"],
-                                        mem["time"])
-        out["retrieval"] = (heads.softmax_xent(r, target) * w, w)
-
-    if "arm_mode" in labels:
-        m = labels["arm_mode"]
-        w = ((m >= 0) & (m < len(heads.ARM_MODES))).astype(jnp.float32) * valid
-        ce = heads.softmax_xent(aux["mode_logits"], jnp.clip(m, 0, len(heads.ARM_MODES) - 1))
-        out["mode"] = ((ce * w).sum(), w.sum())
+    prefix_out = aux["prefix_out"]
+    m = lab["arm_mode"]
+    out["mode"] = _ce(arms_model.mode_logits(mp, prefix_out, c.mask), m, (m >= 0) & (m < len(heads.ARM_MODES)),
+                      valid)
+    dl = decision.decision_logits(params["decision"], prefix_out, c.mask, obj_start, obs.slot_uid >= 0)
+    target, w = B.slot_target(lab, obs.slot_uid)
+    out["slot"] = _ce(dl["slot"], target, w > 0, valid)
+    d = lab["arm_dest"]
+    out["dest"] = _ce(dl["dest"], d, (d >= 0) & (d < decision.NUM_DEST), valid)
     zero = jnp.zeros((), jnp.float32)
-    return {t: tuple(jnp.asarray(x, jnp.float32) for x in out.get(t, (zero, zero))) for t in TERMS}
+    return {t: tuple(jnp.asarray(v, jnp.float32) for v in out.get(t, (zero, zero))) for t in TERMS}
 
 
-def batch_loss(params: Any, mcfg: ModelConfig, tables: B.Tables, weights: Mapping[str, float], key: jax.Array,
+def batch_loss(params: dict, tables: B.Tables, weights: Mapping[str, float], key: jax.Array,
                batch: dict, norm: Mapping[str, Any], dropout: float) -> tuple[jax.Array, dict]:
     """Batched loader arrays (leading axis B) -> (total loss [], metrics {term: mean, "total"}).
 
-    `norm`: {"action", "proprio"} NormStats (arrays); one PRNG key per sample is split from `key`.
+    `norm`: {"action", ...} NormStats (arrays); one PRNG key per sample is split from `key`.
+    The frozen leaves (train.batch.FROZEN) get no gradient.
     """
+    params = {k: (jax.lax.stop_gradient(v) if k in B.FROZEN else v) for k, v in params.items()}
     n = batch["valid"].shape[0]
     keys = jax.random.split(key, n)
-    fn = lambda k, s: sample_terms(params, mcfg, tables, k, B.normalize_sample(s, norm), dropout)  # noqa: E731
+    fn = lambda k, s: sample_terms(params, tables, k, B.normalize_sample(s, norm), dropout)  # noqa: E731
     terms = jax.vmap(fn)(keys, batch)
     metrics, total = {}, jnp.zeros((), jnp.float32)
     for t in TERMS:

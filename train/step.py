@@ -1,9 +1,9 @@
 """The jitted, sharded train step (and the matching evaluation step).
 
     mesh = mesh_lib.make_mesh(train_cfg.fsdp)
-    step = make_train_step(model_cfg, train_cfg, tables, mesh, params_shape)
-    state = init_state(params, opt, mesh)
-    state, metrics = step.train(state, put_batch(batch, mesh), norm)   # norm: replicated NormStats
+    steps = make_steps(model_cfg, train_cfg, tables, mesh, state_shape)
+    state = shard_state(init_state(B.init_params(tables, key, stats["action"]), make_optimizer(train_cfg)), mesh)
+    state, metrics = steps.train(state, put_batch(batch, mesh), norm)  # norm: replicated NormStats
 
 One function over a `jax.sharding.Mesh` with axes ('data', 'fsdp'): the batch's
 leading axis is split over every device; parameters (and their optimizer
@@ -29,6 +29,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from arms_jax.plumbing import mesh as mesh_lib
+from arms_jax.plumbing.errors import ConfigError
 from models.config import ModelConfig
 from train import batch as B
 from train import loss as loss_lib
@@ -107,11 +108,20 @@ class Steps:
     mesh: Mesh
 
 
+def make_optimizer(tcfg: Any) -> optim.Optimizer:
+    """The run's optimizer: `train` settings with the policy's dataset constants (train.batch.FROZEN)
+    always frozen. Use it for `init_state` too, so the optimizer state has the same shape."""
+    frozen = tuple(dict.fromkeys(tuple(tcfg.frozen) + B.FROZEN))
+    return optim.make_optimizer(dataclasses.replace(tcfg, frozen=frozen))
+
+
 def make_steps(mcfg: ModelConfig, tcfg: Any, tables: B.Tables, mesh: Mesh, state_shape: TrainState,
                min_bytes: int = FSDP_MIN_BYTES) -> Steps:
     """Jit the train and eval steps for these configs on `mesh` (state_shape: a TrainState of
-    arrays or ShapeDtypeStructs, for the shardings)."""
-    opt = optim.make_optimizer(tcfg)
+    arrays or ShapeDtypeStructs, for the shardings; its params are the policy's tree)."""
+    if tables.policy.model_cfg != mcfg:
+        raise ConfigError("model: the tables' policy was made for another model config")
+    opt = make_optimizer(tcfg)
     weights = loss_lib.weights_of(tcfg)
     base_key = jax.random.PRNGKey(tcfg.seed)
     s_shard = state_shardings(state_shape, mesh, min_bytes)
@@ -121,8 +131,7 @@ def make_steps(mcfg: ModelConfig, tcfg: Any, tables: B.Tables, mesh: Mesh, state
         # The key of micro-step k is a pure function of (seed, k): resuming replays it exactly.
         key = jax.random.fold_in(base_key, state.step)
         grad_fn = jax.value_and_grad(loss_lib.batch_loss, has_aux=True)
-        (loss, metrics), grads = grad_fn(state.params, mcfg, tables, weights, key, batch, norm,
-                                         tcfg.context_dropout)
+        (loss, metrics), grads = grad_fn(state.params, tables, weights, key, batch, norm, tcfg.context_dropout)
         params, opt_state, stats = opt.update(grads, state.opt_state, state.params)
         ok = jnp.isfinite(loss) & jnp.isfinite(stats["grad_norm"])
         params, opt_state = _select(ok, (params, opt_state), (state.params, state.opt_state))
@@ -137,7 +146,7 @@ def make_steps(mcfg: ModelConfig, tcfg: Any, tables: B.Tables, mesh: Mesh, state
         return new, metrics
 
     def evaluate(params: Any, batch: dict, norm: dict, key: jax.Array) -> dict:
-        _, metrics = loss_lib.batch_loss(params, mcfg, tables, weights, key, batch, norm, 0.0)
+        _, metrics = loss_lib.batch_loss(params, tables, weights, key, batch, norm, 0.0)
         n = batch["valid"].astype(jnp.float32).sum()
         return {k: v * n for k, v in metrics.items()} | {"samples": n}
 

@@ -32,6 +32,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="bench_out", help="where train.md / train.jsonl go")
 
 
+NUM_SLOTS = 8  # the stream families' object slots (sim_mjx.streams.Composer.check)
+
+
 def synthetic_batch(cfg, batch_size: int, seed: int = 0) -> tuple[dict, dict]:
     """(batch, vocab): numpy arrays shaped like train.data.Loader's for `cfg` (a RunConfig)."""
     import numpy as np
@@ -53,7 +56,14 @@ def synthetic_batch(cfg, batch_size: int, seed: int = 0) -> tuple[dict, dict]:
                    "primitive": rng.integers(0, 8, (Bn, 2)).astype(np.int32),
                    "collision": rng.random(Bn) < 0.1,
                    "recall_target": np.full((Bn,), 10, np.int32),
-                   "arm_mode": rng.integers(0, 3, (Bn, 2)).astype(np.int32)},
+                   "arm_mode": rng.integers(0, 3, (Bn, 2)).astype(np.int32),
+                   "arm_slot": rng.integers(-1, NUM_SLOTS, (Bn, 2)).astype(np.int32),
+                   "arm_dest": rng.integers(-1, 3, (Bn, 2)).astype(np.int32),
+                   "slot_obj": np.tile(10 + np.arange(NUM_SLOTS, dtype=np.int32), (Bn, 1))},
+        # slot s is a vertical band of the image, so every object token pools some patches
+        "seg": np.broadcast_to((np.arange(S) * NUM_SLOTS // S).astype(np.int16), (Bn, F, S, S)).copy(),
+        **{k: np.full((Bn, I), -1, np.int32) for k in ("instr_q_verb", "instr_q_class", "instr_q_arm", "instr_q_k")},
+        "instr_q_from_last": np.zeros((Bn, I), bool), "instr_q_active": np.zeros((Bn, I), bool),
         "tick": np.full((Bn,), 500, np.int32), "stream": np.zeros((Bn,), np.int32), "valid": np.ones((Bn,), bool),
         "hist_verb": rng.integers(0, 3, (Bn, K)).astype(np.int32),
         "hist_arm": rng.integers(0, 2, (Bn, K)).astype(np.int32),
@@ -78,10 +88,9 @@ def bench_preset(name: str, args, batch_size=None) -> dict:
 
     from arms_jax import config
     from arms_jax.plumbing import mesh as mesh_lib
-    from models import arms_model
     from models.counts import count_params
     from train import batch as B
-    from train import normalize, optim
+    from train import normalize
     from train import step as step_lib
 
     cfg = config.preset(name)
@@ -89,15 +98,15 @@ def bench_preset(name: str, args, batch_size=None) -> dict:
     cfg = config.override(cfg, {"train.batch_size": bs, "train.grad_accum": 1, "train.fsdp": args.fsdp,
                                 "model.remat": bool(args.remat)})
     batch, vocab = synthetic_batch(cfg, bs)
-    tables = B.make_tables(vocab, cfg.data.history, cfg.policy)
+    tables = B.make_tables(vocab, cfg.policy, cfg.model, NUM_SLOTS)
     mesh = mesh_lib.make_mesh(args.fsdp)
-    opt = optim.make_optimizer(cfg.train)
-    fresh = lambda: step_lib.init_state(arms_model.init(jax.random.PRNGKey(0), cfg.model), opt)  # noqa: E731
+    opt = step_lib.make_optimizer(cfg.train)
+    stats = {k: normalize.NormStats(*(np.full(14, v, np.float32) for v in (0.0, 1.0, -1.0, 1.0)))
+             for k in B.NORM_KEYS}
+    fresh = lambda: step_lib.init_state(B.init_params(tables, jax.random.PRNGKey(0), stats["action"]), opt)  # noqa: E731
     shape = jax.eval_shape(fresh)
     steps = step_lib.make_steps(cfg.model, cfg.train, tables, mesh, shape)
     state = jax.jit(fresh, out_shardings=step_lib.state_shardings(shape, mesh))()
-    stats = {k: normalize.NormStats(*(np.full(14, v, np.float32) for v in (0.0, 1.0, -1.0, 1.0)))
-             for k in B.NORM_KEYS}
     norm, dev_batch = step_lib.put_norm(stats, mesh), step_lib.put_batch(batch, mesh)
 
     t0 = time.perf_counter()

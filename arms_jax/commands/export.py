@@ -1,0 +1,82 @@
+"""`arms export RUN --format safetensors|jax-export`: a trained policy without the optimizer or the code.
+
+* `safetensors` writes `model.safetensors` (every policy parameter, config JSON
+  in its metadata) and `config.json`: loadable with `arms_jax.export.load_safetensors`
+  or any safetensors reader.
+* `jax-export` serialises the jitted policy tick (`Policy.step`, StableHLO via
+  `jax.export`) with the trained parameters as its first argument, so it runs
+  with nothing but `jax` (`arms_jax.export.load_jax_export`). The exported tick
+  is the `flow` executor's: the `skill` executor drives a physics-side skill
+  controller, which is the robot's, not the network's. The policy state and
+  observation layouts are written beside it (`policy_step.json`).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+HELP = "export a trained run: weights + config as safetensors, or the jitted policy tick via jax.export"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run", metavar="RUN", help="training run directory (config.json, checkpoints/)")
+    p.add_argument("--format", required=True, choices=("safetensors", "jax-export"))
+    p.add_argument("--out", default=None, metavar="DIR", help="output directory (default RUN/export)")
+    p.add_argument("--platforms", default=None, help="jax-export lowering targets, e.g. cpu,cuda (default: this one)")
+
+
+def _policy_and_params(run_dir: Path, cfg, executor: str | None = None):
+    from arms_jax.policy import Policy
+    from eval.suites import load_policy_params
+    from sim_mjx.scene import build_scene
+    pcfg = cfg.policy if executor is None else dataclasses.replace(cfg.policy, executor=executor)
+    scene = build_scene(dataclasses.replace(cfg.sim, num_slots=max(cfg.sim.num_slots, 8)))
+    policy = Policy(pcfg, cfg.model, scene.num_slots, scene if pcfg.executor == "skill" else None)
+    params, notes = load_policy_params(run_dir, policy)
+    return policy, params, notes
+
+
+def run(args: argparse.Namespace) -> int:
+    import jax
+    import numpy as np
+
+    from arms_jax import config as config_lib
+    from arms_jax import export
+    from arms_jax.plumbing.errors import CheckpointError
+
+    run_dir = Path(args.run)
+    if not (run_dir / "config.json").exists():
+        raise CheckpointError(f"{run_dir}: expected a training run directory with config.json")
+    cfg = config_lib.load(run_dir / "config.json")
+    out = Path(args.out) if args.out else run_dir / "export"
+    out.mkdir(parents=True, exist_ok=True)
+    if args.format == "safetensors":
+        _, params, notes = _policy_and_params(run_dir, cfg)
+        path = export.export_safetensors(params, config_lib.to_dict(cfg), out)
+        print(f"wrote {path} ({'; '.join(notes)})")
+        return 0
+
+    from arms_jax.observation import synthetic_obs
+    from arms_jax.synthetic_stream import StreamSpec, instruction_arrays
+    from arms_jax import memory as memory_lib
+    policy, params, notes = _policy_and_params(run_dir, cfg, executor="flow")
+    spec = StreamSpec(image_hw=(cfg.sim.camera_height, cfg.sim.camera_width), num_slots=policy.num_slots,
+                      instr_len=cfg.policy.instr_len)
+    ids, mask = instruction_arrays(spec)
+    n = ids.shape[0]
+    obs = synthetic_obs(jax.numpy.int32(0), spec.image_hw, spec.num_slots, ids, mask,
+                        jax.numpy.ones((n,), bool), jax.numpy.ones((n,), bool),
+                        memory_lib.query(verb=jax.numpy.zeros((n,), jax.numpy.int32)))
+    pstate = policy.init_state(jax.random.key(0), np.zeros(14, np.float32))
+    platforms = tuple(args.platforms.split(",")) if args.platforms else None
+    path = export.export_jax(policy.step, (params, pstate, obs), out / "policy_step.jax", platforms=platforms)
+    layout = {"inputs": ["params", "policy_state", "observation"],
+              "params": [str(p) for p, _ in jax.tree_util.tree_flatten_with_path(params)[0]],
+              "observation": {k: list(np.shape(v)) for k, v in obs._asdict().items() if v is not None
+                              and hasattr(v, "shape")},
+              "notes": notes}
+    (out / "policy_step.json").write_text(json.dumps(layout, indent=2) + "\n")
+    print(f"wrote {path} and {out / 'policy_step.json'} ({'; '.join(notes)})")
+    return 0
