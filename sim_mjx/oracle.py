@@ -44,8 +44,10 @@ VERB_OF_DEST = ("stowed", "boxed", "placed")     # a completed action's verb, by
 
 @dataclasses.dataclass(frozen=True)
 class OracleConfig:
-    """reach: max xy distance (m) from an arm's base for an object or destination it serves."""
+    """reach: max xy distance (m) from an arm's base for an object or destination it serves;
+    shared_half_width: |x| (m) below which the table is both arms' space (see `_dispatch`)."""
     reach: float = 0.60
+    shared_half_width: float = 0.12
     expert: expert.ExpertConfig = expert.ExpertConfig(plan_horizon=16)
 
 
@@ -62,6 +64,7 @@ class OracleState(NamedTuple):
     task_arm: jax.Array
     task_start: jax.Array
     task_end: jax.Array
+    task_xy: jax.Array         # [NT,2] where the object was when its task started
     arm_task: jax.Array        # [2] row or -1
     arm_cmd: jax.Array         # [2] command ids issued
     arm_start: jax.Array       # [2] tick the current task started
@@ -83,7 +86,7 @@ def init(scene) -> OracleState:
         expert=expert.expert_init(scene),
         task_valid=z(NT, False, bool), task_kind=z(NT, 0), task_uid=z(NT, -1), task_dest=z(NT, 0),
         task_prio=z(NT, 0), task_release=z(NT, -1), task_status=z(NT, PENDING), task_arm=z(NT, -1),
-        task_start=z(NT, -1), task_end=z(NT, -1),
+        task_start=z(NT, -1), task_end=z(NT, -1), task_xy=jnp.zeros((NT, 2), jnp.float32),
         arm_task=z(2, -1), arm_cmd=z(2, 0), arm_start=z(2, -1),
         hist_uid=z(HISTORY, -1), hist_arm=z(HISTORY, -1), hist_class=z(HISTORY, -1), hist_dest=z(HISTORY, -1),
         hist_tick=z(HISTORY, -1), hist_n=jnp.int32(0),
@@ -173,8 +176,19 @@ def _reachable(cfg: OracleConfig, arm, xy) -> jax.Array:
     return jnp.linalg.norm(xy - base) <= cfg.reach
 
 
+def _shared(cfg: OracleConfig, xy, dest) -> jax.Array:
+    """Whether a task works in the space both arms reach: the middle of the table or the bin."""
+    return (jnp.abs(xy[..., 0]) < cfg.shared_half_width) | (dest == streams.BIN)
+
+
 def _dispatch(cfg: OracleConfig, scene, os: OracleState, t, slot_uid, obj_pos, contain) -> tuple[OracleState, jax.Array]:
-    """Give each free arm its best feasible task. Returns (state, began bool[2])."""
+    """Give each free arm its best feasible task. Returns (state, began bool[2]).
+
+    Besides reach, one rule keeps the arms apart before the contact query has to:
+    while one arm works in the shared space (`_shared`), the other does not start
+    a task there. Holding an arm still on a predicted collision (in `tick`) is not
+    enough on its own, since the held arm can stand in the other's path.
+    """
     dest_xy = jnp.asarray(facts.receptacle_boxes(scene)[0][:, :2])
     began = jnp.zeros((2,), bool)
     for arm in range(2):
@@ -182,13 +196,18 @@ def _dispatch(cfg: OracleConfig, scene, os: OracleState, t, slot_uid, obj_pos, c
         slots = jax.vmap(lambda u: _slot_of(slot_uid, u))(os.task_uid)
         xy = obj_pos[jnp.maximum(slots, 0), :2]
         in_dest = contain[jnp.maximum(slots, 0)] == os.task_dest
+        other = os.arm_task[1 - arm]
+        other_row = jnp.maximum(other, 0)
+        other_shared = (other >= 0) & _shared(cfg, os.task_xy[other_row], os.task_dest[other_row])
         ok = (os.task_valid & (os.task_status == PENDING) & (os.task_release <= t) & (slots >= 0) & ~in_dest
+              & ~(other_shared & _shared(cfg, xy, os.task_dest))
               & jax.vmap(lambda p: _reachable(cfg, arm, p))(xy)
               & jax.vmap(lambda d: _reachable(cfg, arm, dest_xy[d]))(os.task_dest))
         score = os.task_prio * 100_000 - os.task_release * 10 - jnp.arange(NT)
         best = jnp.argmax(jnp.where(ok, score, jnp.iinfo(jnp.int32).min))
         go = free & ok.any()
         os = os._replace(
+            task_xy=os.task_xy.at[best].set(jnp.where(go, xy[best], os.task_xy[best])),
             task_status=os.task_status.at[best].set(jnp.where(go, ACTIVE, os.task_status[best])),
             task_arm=os.task_arm.at[best].set(jnp.where(go, arm, os.task_arm[best])),
             task_start=os.task_start.at[best].set(jnp.where(go, t, os.task_start[best])),
@@ -215,7 +234,7 @@ def drop_targets(scene, arm, slot, dest, contain) -> tuple[jax.Array, jax.Array]
     count = jnp.sum(contain == dest)
     side = jnp.where(arm == 0, -1.0, 1.0) * jnp.where(count % 2 == 0, 1.0, -1.0)
     long = jnp.asarray([k == "capsule" for k in scene.slot_kind])[slot]
-    return target.at[0].add(jnp.where(long, 0.0, 0.45 * half_x * side)), axis
+    return target.at[0].add(jnp.where(long, 0.0, 0.5 * half_x * side)), axis
 
 
 def _commands(scene, os: OracleState, slot_uid, contain) -> expert.Command:

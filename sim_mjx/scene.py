@@ -61,7 +61,7 @@ _LINK_MASS = {"shoulder_link": 0.8, "upper_arm_link": 0.8, "upper_forearm_link":
 # Receptacles: name -> (centre x, centre y, inner half x, inner half y, wall half height, rgba).
 _RECEPTACLES = {
     "bin": (0.0, 0.52, 0.10, 0.08, 0.045, "0.35 0.35 0.38 1"),
-    "box": (-0.26, 0.44, 0.07, 0.06, 0.035, "0.62 0.45 0.28 1"),
+    "box": (-0.26, 0.44, 0.10, 0.07, 0.035, "0.62 0.45 0.28 1"),  # two cups side by side (8 cm rims)
     "tray": (0.26, 0.44, 0.10, 0.07, 0.012, "0.15 0.45 0.55 1"),
 }
 WALL_T = 0.006  # wall half thickness
