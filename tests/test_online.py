@@ -73,8 +73,9 @@ def test_family_d_overload_tiers(programs):
         by_obj = {g.obj_id: g for g in s.guards}
         fruit_high = int(p.in_priority[1]) == 2
         assert by_obj[2].priority == (0 if fruit_high else 1)
-        assert by_obj[4].priority == (1 if fruit_high else 0) and by_obj[4].destination == streams.TRAY
-        assert by_obj[4].allowed_arms == (1,)                             # the tray is out of the left arm's reach
+        assert by_obj[4].priority == (1 if fruit_high else 0) and by_obj[4].destination == streams.BIN
+        # the two late objects are within both arms' reach, so the tiers alone decide who goes first
+        assert by_obj[3].allowed_arms == (0, 1) and by_obj[4].allowed_arms == (0, 1)
 
 
 def test_recall_resolves_from_the_runs_own_history(programs):
