@@ -275,7 +275,12 @@ def evaluate(env, agent: Agent, comp: streams.Composer, cfg: EvalConfig, *, tick
     return logs, stats
 
 
-def composer_for(env, ticks: int, split: str = "heldout", path: Optional[str] = None) -> streams.Composer:
-    """The stream composer of `env`'s slot layout, `ticks` long, drawing paraphrases of `split`."""
+def composer_for(env, ticks: int, split: str = "heldout", path: Optional[str] = None,
+                 skill_ticks: int = streams.Composer.skill_ticks) -> streams.Composer:
+    """The stream composer of `env`'s slot layout, `ticks` long, drawing paraphrases of `split`
+    (`skill_ticks` spaces its events, as `stream.skill_ticks`); checked to fit every family."""
     n_para = max(streams.language.num_paraphrases(k, split, path) for k in range(len(streams.language.KINDS)))
-    return streams.Composer(slot_kind=tuple(env.scene.slot_kind), length=ticks, paraphrases=n_para)
+    comp = streams.Composer(slot_kind=tuple(env.scene.slot_kind), length=ticks, paraphrases=n_para,
+                            skill_ticks=skill_ticks)
+    comp.check()
+    return comp

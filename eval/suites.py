@@ -90,8 +90,11 @@ def run_table2(out_dir: str | Path, *, ckpt: Optional[str] = None, episodes: Opt
         raise ConfigError(f"--ckpt: rows {', '.join(learned)} need a trained run; only the Oracle runs without one")
     sim = dataclasses.replace(cfg.sim, num_slots=max(cfg.sim.num_slots, 8), camera=bool(learned) or cfg.sim.camera)
     env = DualArmEnv(sim)
+    # the oracle reads the world, not the camera: its row skips rendering (same scene, same physics)
+    oracle_env = DualArmEnv(dataclasses.replace(sim, camera=cfg.sim.camera), scene=env.scene) \
+        if sim.camera != cfg.sim.camera else env
     T = ticks or cfg.stream.ticks
-    comp = online.composer_for(env, max(T, 1300), ecfg.split, instructions)
+    comp = online.composer_for(env, T, ecfg.split, instructions, cfg.stream.skill_ticks)
     B = batch or min(sim.num_envs, ecfg.episodes_per_family * len(families))
     out = Path(out_dir)
     (out / "logs").mkdir(parents=True, exist_ok=True)
@@ -111,7 +114,8 @@ def run_table2(out_dir: str | Path, *, ckpt: Optional[str] = None, episodes: Opt
             agent = baselines.make_agent(r, Policy, cfg.policy, cfg.model, params, env.scene, ecfg.split,
                                          instructions)
         t0 = time.perf_counter()
-        logs, stats = online.evaluate(env, agent, comp, ecfg, ticks=T, batch=B, families=families)
+        row_env = oracle_env if r == baselines.ORACLE else env
+        logs, stats = online.evaluate(row_env, agent, comp, ecfg, ticks=T, batch=B, families=families)
         write_jsonl(out / "logs" / f"{slug(r)}.jsonl", logs)
         results[r] = summarize(logs, ecfg)
         failures[r] = failure_table(logs, ecfg)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from arms_jax import config
+from arms_jax.plumbing.errors import DataError
 from sim_mjx import objects, oracle, streams
 from train import build, dataset as ds, mcap_io
 from train.config import DataConfig
@@ -101,3 +102,6 @@ def test_build_end_to_end_and_resume(tmp_path):
     assert fixed["built"] == 1
     rec_a = mcap_io.read_stream(path)
     assert rec_a.ticks == 120 and ds.validate(tmp_path).ok
+    other = config.override(cfg, {"stream.skill_ticks": "25"})
+    with pytest.raises(DataError, match="stream.skill_ticks"):
+        build.build(tmp_path, other, streams_n=3, batch=2, progress=False)

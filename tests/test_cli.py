@@ -61,3 +61,20 @@ def test_info_model_counts_without_allocating(capsys):
     assert abs(params["total"] - openpi_total) / openpi_total < 0.005
     assert cli.main(["info", "--model", "pi5"]) == 1
     assert "did you mean 'pi05'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", ["demo", "data", "train", "eval", "export", "rollout", "bench"])
+def test_every_capability_has_a_subcommand(capsys, command):
+    with pytest.raises(SystemExit) as e:
+        cli.main([command, "--help"])
+    assert e.value.code == 0 and "usage: arms " + command in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_demo_runs_the_whole_pipeline(tmp_path):
+    """`arms demo` end to end (about 10 minutes on 2 CPU cores): dataset, run, report all exist."""
+    assert cli.main(["demo", "--out", str(tmp_path)]) == 0
+    summary = json.loads((tmp_path / "demo.json").read_text())
+    assert summary["streams"] == 4 and summary["train_steps"] == 40
+    report = (tmp_path / "eval" / "report.md").read_text()
+    assert "| ARMS |" in report and "| Oracle / Human |" in report

@@ -126,11 +126,11 @@ class Builder:
         state, os = self._start(keys)
         chunks = []
         n_chunks = -(-self.comp.length // CHUNK_TICKS)
-        for _ in range(n_chunks):
+        for c in range(n_chunks):
             state, os, recs = self._run(state, os, progs)
             chunks.append(jax.tree.map(np.asarray, recs))
-            if on_chunk:
-                on_chunk(CHUNK_TICKS * len(ids))
+            if on_chunk:  # ticks of this chunk that belong to the episode, for every real stream
+                on_chunk(min(CHUNK_TICKS, self.comp.length - c * CHUNK_TICKS) * len(ids))
         recs = jax.tree.map(lambda *xs: np.concatenate(xs, axis=1)[:, :self.comp.length], *chunks)
         return jax.tree.map(np.asarray, progs), recs, jax.tree.map(np.asarray, os)
 
@@ -159,6 +159,14 @@ def build(out_dir: str | Path, cfg, *, streams_n: int, batch: int = 8, seed: int
             path.unlink()  # a damaged shard is regenerated
         todo.append(i)
     run_config = config_lib.to_dict(cfg)
+    if (out / "config.json").exists() and len(todo) < streams_n:
+        # resuming: streams already written must come from the same world and stream program
+        old = config_lib.to_dict(config_lib.load(out / "config.json"))
+        diff = [f"{sec}.{k}" for sec in ("sim", "stream") for k in run_config[sec]
+                if old[sec].get(k) != run_config[sec][k]]
+        if diff:
+            raise DataError(f"{out}: the streams there were built with different {', '.join(diff)}; "
+                            f"build into a new directory or pass the same config")
     config_lib.save(cfg, out / "config.json")
     t0 = time.perf_counter()
     ticks = 0

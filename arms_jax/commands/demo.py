@@ -22,7 +22,10 @@ HELP = "run the whole pipeline at tiny scale on CPU: dataset -> train -> eval (A
 # Sizes that keep the demo within minutes on two CPU cores; --config/--section.field still override.
 DEMO_OVERRIDES = {
     "sim.num_slots": "8", "sim.num_envs": "4", "sim.camera_width": "32", "sim.camera_height": "32",
-    "train.steps": "60", "train.batch_size": "8", "train.eval_every": "30", "train.checkpoint_every": "30",
+    "sim.contact_horizon": "2",
+    # episodes as short as the families allow (5 skills of 225 ticks; the expert's takes 217)
+    "stream.ticks": "1125", "stream.skill_ticks": "225",
+    "train.steps": "40", "train.batch_size": "8", "train.eval_every": "20", "train.checkpoint_every": "20",
     "eval.episodes_per_family": "1",
 }
 
@@ -30,7 +33,7 @@ DEMO_OVERRIDES = {
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="arms_out/demo", metavar="DIR", help="where the demo writes (default %(default)s)")
     p.add_argument("--streams", type=int, default=4, help="dataset streams (families A-D in turn)")
-    p.add_argument("--no-video", action="store_true", help="skip the rollout videos")
+    p.add_argument("--video", action="store_true", help="also write one MP4 per family (a few more minutes)")
 
 
 def demo_config(cfg):
@@ -46,7 +49,7 @@ def demo_config(cfg):
 def run(args: argparse.Namespace) -> int:
     from arms_jax import config as config_lib
     from arms_jax.plumbing import compile_cache
-    from eval import suites
+    from eval import baselines, suites
     from train import build, loop
 
     compile_cache.enable()
@@ -70,8 +73,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"[3/3] eval: ARMS and the Oracle, {cfg.eval.episodes_per_family} episode(s) per family "
           f"-> {out / 'eval'}", flush=True)
     s = time.perf_counter()
-    report = suites.run_table2(out / "eval", ckpt=str(out / "run"), rows=("ARMS", "Oracle"),
-                               video=not args.no_video)
+    report = suites.run_table2(out / "eval", ckpt=str(out / "run"), rows=(baselines.ARMS, baselines.ORACLE),
+                               video=args.video)
     stages["eval_s"] = time.perf_counter() - s
 
     summary = {"dataset": data["dir"], "streams": data["streams"], "run": str(out / "run"),
