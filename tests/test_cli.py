@@ -78,3 +78,17 @@ def test_demo_runs_the_whole_pipeline(tmp_path):
     assert summary["streams"] == 4 and summary["train_steps"] == 40
     report = (tmp_path / "eval" / "report.md").read_text()
     assert "| ARMS |" in report and "| Oracle / Human |" in report
+    # the trained run exports: weights for any safetensors reader, the tick for plain jax
+    run = str(tmp_path / "run")
+    assert cli.main(["export", run, "--format", "safetensors"]) == 0
+    from safetensors.numpy import load_file
+    assert "decision/dest/fc1/b" in load_file(str(tmp_path / "run" / "export" / "model.safetensors"))
+    assert cli.main(["export", run, "--format", "jax-export"]) == 0
+    layout = json.loads((tmp_path / "run" / "export" / "policy_step.json").read_text())
+    code = ("import json, sys, numpy as np, jax; d = sys.argv[1]; "
+            "e = jax.export.deserialize(bytearray(open(d + '/policy_step.jax', 'rb').read())); "
+            "xs = [np.zeros(i['shape'], i['dtype']) for i in json.load(open(d + '/policy_step.json'))['inputs']]; "
+            "print(e.call(*xs)[0].shape)")
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path / "run" / "export")], capture_output=True,
+                         text=True, check=True, cwd=tmp_path).stdout
+    assert out.strip() == "(14,)" and len(layout["inputs"]) > 0

@@ -38,6 +38,33 @@ def _policy_and_params(run_dir: Path, cfg, executor: str | None = None):
     return policy, params, notes
 
 
+def _flat(fn, args):
+    """`fn` over flat leaves (jax.export serialises arrays, not the project's pytree types).
+
+    Returns (flat_fn, flat example inputs, input leaf paths, output leaf paths); typed PRNG
+    keys travel as their uint32 key data.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    paths_leaves, tree = jax.tree_util.tree_flatten_with_path(args)
+    leaves = [x for _, x in paths_leaves]
+    is_key = [jnp.issubdtype(x.dtype, jax.dtypes.prng_key) for x in leaves]
+    impls = [jax.random.key_impl(x) if k else None for x, k in zip(leaves, is_key)]
+    flat_in = [jax.random.key_data(x) if k else x for x, k in zip(leaves, is_key)]
+
+    def unkey(xs):
+        return [jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x for x in xs]
+
+    def flat_fn(*xs):
+        xs = [jax.random.wrap_key_data(x, impl=i) if k else x for x, k, i in zip(xs, is_key, impls)]
+        return unkey(jax.tree.leaves(fn(*jax.tree.unflatten(tree, xs))))
+
+    out_paths = [jax.tree_util.keystr(p) for p, _ in
+                 jax.tree_util.tree_flatten_with_path(jax.eval_shape(fn, *args))[0]]
+    return flat_fn, flat_in, [jax.tree_util.keystr(p) for p, _ in paths_leaves], out_paths
+
+
 def run(args: argparse.Namespace) -> int:
     import jax
     import numpy as np
@@ -71,12 +98,13 @@ def run(args: argparse.Namespace) -> int:
                         memory_lib.query(verb=jax.numpy.zeros((n,), jax.numpy.int32)))
     pstate = policy.init_state(jax.random.key(0), np.zeros(14, np.float32))
     platforms = tuple(args.platforms.split(",")) if args.platforms else None
-    path = export.export_jax(policy.step, (params, pstate, obs), out / "policy_step.jax", platforms=platforms)
-    layout = {"inputs": ["params", "policy_state", "observation"],
-              "params": [str(p) for p, _ in jax.tree_util.tree_flatten_with_path(params)[0]],
-              "observation": {k: list(np.shape(v)) for k, v in obs._asdict().items() if v is not None
-                              and hasattr(v, "shape")},
-              "notes": notes}
+    flat_step, flat_in, names_in, names_out = _flat(policy.step, (params, pstate, obs))
+    path = export.export_jax(flat_step, tuple(flat_in), out / "policy_step.jax", platforms=platforms)
+    layout = {"call": "outputs = load_jax_export(path)(*inputs); leaves in the orders below "
+                      "(PRNG keys as uint32 key data)",
+              "inputs": [{"path": n, "shape": list(np.shape(x)), "dtype": str(x.dtype)}
+                         for n, x in zip(names_in, flat_in)],
+              "outputs": names_out, "notes": notes}
     (out / "policy_step.json").write_text(json.dumps(layout, indent=2) + "\n")
     print(f"wrote {path} and {out / 'policy_step.json'} ({'; '.join(notes)})")
     return 0
