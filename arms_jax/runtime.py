@@ -279,7 +279,8 @@ class Runtime:
         try:
             while True:
                 with buf.cv:
-                    idle = not buf.pending and not buf.in_flight
+                    # a decision still waiting in the mailbox is work too: apply it before stopping
+                    idle = not buf.pending and not buf.in_flight and buf.mailbox is None
                     if buf.error is not None:
                         raise buf.error
                 if k >= ticks and (not drain or idle or k >= ticks + int(10.0 / self.dt)):

@@ -260,7 +260,10 @@ def test_replay_through_the_arms_runtime(arms):
     res = runtime.Runtime(arms["parts"], arms["params"], arms["ps"], src,
                           clock=runtime.FreeRunClock()).run(rec.ticks - 5, drain=False)
     assert len(src.actions) == res.fast_calls == rec.ticks - 5
-    assert res.slow_calls == len(res.decisions) == int(res.final_state.backbone_calls) >= 1
+    # every applied decision is one backbone call; without draining, the run may stop with one
+    # decision computed but not yet applied
+    assert len(res.decisions) == int(res.final_state.backbone_calls) >= 1
+    assert 0 <= res.slow_calls - len(res.decisions) <= 1
     # the memory saw the recorded completions that happened before the end
     assert int(res.final_state.memory.n_writes) == sum(e["tick"] < rec.ticks - 5 for e in rec.events)
 
