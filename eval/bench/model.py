@@ -75,7 +75,13 @@ def prefix_len(cfg, text_len: int) -> int:
 
 def train_flops_per_sample(cfg, text_len: int) -> int:
     """3 x forward FLOPs of flow_loss for one sample (joint prefix + suffix pass)."""
-    tp, ts = prefix_len(cfg, text_len), cfg.action_horizon
+    return flow_train_flops(cfg, prefix_len(cfg, text_len))
+
+
+def flow_train_flops(cfg, prefix_tokens: int) -> int:
+    """3 x forward FLOPs of vision + one joint prefix/suffix pass with `prefix_tokens` prefix tokens
+    (images included) for one sample."""
+    tp, ts = prefix_tokens, cfg.action_horizon
     layer = (_stream_layer_flops(cfg, tp, cfg.width, cfg.mlp_dim)
              + _stream_layer_flops(cfg, ts, cfg.expert_width, cfg.expert_mlp_dim)
              + _attention_flops(cfg, tp + ts, tp + ts))

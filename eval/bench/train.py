@@ -5,9 +5,13 @@ guard, donated state) on one device batch in the loader's format (synthetic
 values, so no dataset and no loader in the timing; `python -m eval.bench data`
 measures the loader). Timing is wall-clock over `--steps` steps after a warm-up
 step, blocking on the last step's outputs (async dispatch would otherwise hide
-device work). FLOPs per step come from XLA's cost analysis of the compiled
-step; MFU = FLOPs/s / peak, with the peak bf16 dense FLOP/s of the card
-(`--peak-tflops` to override; none on CPU).
+device work). Model FLOPs per step are analytic (eval.bench.model.flow_train_flops:
+3 x the forward of the vision tower and the joint prefix/suffix pass, at the
+prefix length the policy's context actually has; the small heads are left
+out). XLA's cost analysis is not used for MFU because it counts the body of
+the scanned layer stack once, not once per layer; it is reported beside as
+`xla_TFLOP_per_step`. MFU = model FLOPs/s / peak, with the peak bf16 dense
+FLOP/s of the card (`--peak-tflops` to override; none on CPU).
 """
 from __future__ import annotations
 
@@ -82,12 +86,25 @@ def _flops(compiled) -> float:
     return float((cost or {}).get("flops", float("nan")))
 
 
+def _prefix_tokens(tables, params, batch: dict) -> int:
+    """Length of the backbone prefix (images + instructions + context segments) of one sample."""
+    import jax
+    import numpy as np
+
+    from train import batch as B
+    one = jax.tree.map(lambda a: np.asarray(a)[0], batch)
+    drop = B.drop_vector(tables, jax.random.PRNGKey(0), 0.0)
+    c = jax.eval_shape(lambda p, s: B.policy_forward(tables, p, s, jax.random.PRNGKey(0), drop)[0], params, one)
+    return int(c.mask.shape[-1])
+
+
 def bench_preset(name: str, args, batch_size=None) -> dict:
     import jax
     import numpy as np
 
     from arms_jax import config
     from arms_jax.plumbing import mesh as mesh_lib
+    from eval.bench.model import flow_train_flops
     from models.counts import count_params
     from train import batch as B
     from train import normalize
@@ -112,7 +129,9 @@ def bench_preset(name: str, args, batch_size=None) -> dict:
     t0 = time.perf_counter()
     compiled = steps.train.lower(state, dev_batch, norm).compile()
     compile_s = time.perf_counter() - t0
-    flops = _flops(compiled)
+    xla_flops = _flops(compiled)
+    prefix_tokens = _prefix_tokens(tables, state.params, batch)
+    flops = bs * flow_train_flops(cfg.model, prefix_tokens)
     state, m = steps.train(state, dev_batch, norm)  # warm-up
     jax.block_until_ready(m)
     best = float("inf")
@@ -130,7 +149,8 @@ def bench_preset(name: str, args, batch_size=None) -> dict:
     return {"preset": name, "params_M": count_params(cfg.model)["total"] / 1e6, "batch": bs,
             "dtype": cfg.model.dtype, "devices": f"{jax.device_count()}x {kind}", "compile_s": compile_s,
             "steps_per_s": 1.0 / best, "samples_per_s": bs / best, "step_ms": best * 1e3,
-            "TFLOP_per_step": flops / 1e12, "TFLOP_per_s": achieved / 1e12,
+            "prefix_tokens": prefix_tokens, "TFLOP_per_step": flops / 1e12, "TFLOP_per_s": achieved / 1e12,
+            "xla_TFLOP_per_step": xla_flops / 1e12,
             "MFU": (achieved / peak_total) if peak_total else "n/a",
             "loss_finite": bool(np.isfinite(float(m["total"])))}
 
