@@ -208,3 +208,81 @@ def _cell(v: Any) -> str:
     if isinstance(v, float):
         return f"{v:.4g}"
     return "" if v is None else str(v)
+
+
+# ----------------------------------------------------------------------------- long-stream suite
+
+def memory_series(records: Mapping[str, Mapping[str, np.ndarray]]) -> dict[str, dict[str, Any]]:
+    """Per row with a `memory_valid` record [E, T]: mean / max entries over episodes per tick and the
+    peak and final counts (the memory must stay bounded however long the stream)."""
+    out = {}
+    for name, rec in records.items():
+        mv = np.asarray(rec["memory_valid"], np.float64)
+        out[name] = {"mean": mv.mean(0), "max": mv.max(0), "peak": int(mv.max()), "final_mean": float(mv[:, -1].mean())}
+    return out
+
+
+def long_table(results: Mapping[str, dict], mem: Mapping[str, dict], capacity: int) -> str:
+    """Markdown: retention (EAS on the long streams) per family and overall, Recall, FG-Res, memory."""
+    lines = ["| Method | Retention (EAS) | " + " | ".join(f"EAS {f}" for f in FAMILIES)
+             + " | Recall | FG-Res | memory peak / capacity |",
+             "|---|---:|" + "---:|" * len(FAMILIES) + "---:|---:|---:|"]
+    for name, s in results.items():
+        o = s["overall"]
+        fams = [fmt((s["families"].get(f) or {}).get("EAS")) for f in FAMILIES]
+        m = mem.get(name)
+        mcell = f"{m['peak']} / {capacity}" if m else "–"
+        lines.append(f"| {name} | {fmt(o['EAS'])} | " + " | ".join(fams)
+                     + f" | {fmt(o['Recall'])} | {fmt(o['FG-Res'])} | {mcell} |")
+    return "\n".join(lines) + "\n"
+
+
+def memory_png(mem: Mapping[str, dict], capacity: int, ctrl_dt: float) -> bytes:
+    """Memory entries over stream time (mean over episodes, shaded to the max), one line per row."""
+    def draw(plt):
+        fig, ax = plt.subplots(figsize=(6.4, 3.2))
+        for name, m in mem.items():
+            t = np.arange(m["mean"].shape[0]) * ctrl_dt / 60.0
+            ax.plot(t, m["mean"], label=name)
+            ax.fill_between(t, m["mean"], m["max"], alpha=0.2)
+        ax.axhline(capacity, color="k", ls="--", lw=0.8, label="capacity")
+        ax.set_xlabel("stream time (min)")
+        ax.set_ylabel("memory entries")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        return fig
+    return _plot_png(draw)
+
+
+def write_long_report(out_dir: str | Path, results: Mapping[str, dict],
+                      records: Mapping[str, Mapping[str, np.ndarray]], *, meta: Mapping[str, Any],
+                      extra: Optional[Mapping[str, dict]] = None,
+                      failures: Optional[Mapping[str, Mapping[str, Mapping]]] = None, ctrl_dt: float = 0.02) -> Path:
+    """long.md + long_metrics.jsonl + memory_over_time.png of the long-stream suite; returns long.md."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cap = int(meta.get("memory capacity", 0))
+    mem = memory_series(records)
+    parts = ["# Long never-reset streams (Table 3, last row)\n",
+             "\n".join(f"* {k}: {v}" for k, v in meta.items()) + "\n",
+             "\nRetention = EAS (docs/METRICS.md) on streams whose events are spread over the whole "
+             "stream: guards fire and recalls ask minutes after they were set or done.\n",
+             "\n## Retention\n", long_table(results, mem, cap),
+             "\n## Table 2 metrics on the long streams\n", table2(results)]
+    if failures:
+        parts += ["\n## Why episodes failed (eval.diagnose)\n", failure_md(failures)]
+    if mem:
+        parts.append("\n## Memory over time\n\n![memory](memory_over_time.png)\n")
+    path = atomic_write_text(out / "long.md", "".join(parts))
+    with JsonlWriter(out / "long_metrics.jsonl", mode="w") as w:
+        for name, s in results.items():
+            m = mem.get(name, {})
+            for fam, row in s["families"].items():
+                w.write({"suite": "long", "row": name, "family": fam, **row})
+            w.write({"suite": "long", "row": name, "family": "overall", **s["overall"],
+                     "retention": s["overall"]["EAS"], "memory_peak": m.get("peak"),
+                     "memory_final_mean": m.get("final_mean"), "memory_capacity": cap,
+                     **((extra or {}).get(name, {}))})
+    if mem:
+        atomic_write_bytes(out / "memory_over_time.png", memory_png(mem, cap, ctrl_dt))
+    return Path(path)

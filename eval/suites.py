@@ -1,6 +1,8 @@
-"""Evaluation suites: `table2` (every baseline, ARMS, every ablation and the Oracle, one invocation).
+"""Evaluation suites: `table2` (every baseline, ARMS, every ablation and the Oracle, one invocation)
+and `long` (the same rows on >= 10-minute never-reset streams: retention and memory size over time).
 
     run_table2(out_dir, ckpt=RUN, episodes=150, rows=None, instructions=None)
+    run_long(out_dir, ckpt=RUN, minutes=10, ...)
 
 Per row: Online rollouts of `episodes` per family (held-out paraphrases
 unless `eval.split` says otherwise; a user template file with
@@ -14,7 +16,7 @@ import dataclasses
 import re
 import time
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import NamedTuple, Optional, Sequence
 
 from arms_jax.plumbing.errors import CheckpointError, ConfigError, did_you_mean
 from eval import baselines, online, report
@@ -22,7 +24,7 @@ from eval.diagnose import failure_table
 from eval.metrics import summarize
 from eval.rollout_log import write_jsonl
 
-SUITES = ("table2",)
+SUITES = ("table2", "long")
 
 
 def slug(name: str) -> str:
@@ -71,11 +73,21 @@ def _run_config(ckpt: Optional[str], cli_cfg=None):
     return cfg if cli_cfg is None else dataclasses.replace(cfg, eval=cli_cfg.eval)
 
 
-def run_table2(out_dir: str | Path, *, ckpt: Optional[str] = None, episodes: Optional[int] = None,
-               rows: Optional[Sequence[str]] = None, instructions: Optional[str] = None,
-               batch: Optional[int] = None, ticks: Optional[int] = None, families: Sequence[str] = ("A", "B", "C", "D"),
-               video: bool = True, cli_cfg=None) -> Path:
-    """Evaluate every requested row of Table 2 and write the report into `out_dir`; returns report.md."""
+class _Setup(NamedTuple):
+    cfg: object
+    ecfg: object
+    rows: tuple
+    env: object
+    oracle_env: object
+    comp: object
+    ticks: int
+    batch: int
+    params: object
+    notes: list
+
+
+def _setup(ckpt, episodes, rows, instructions, batch, ticks, families, cli_cfg, skill_ticks=None) -> _Setup:
+    """Config, rows (checked), envs, composer and the checkpoint's params shared by every suite."""
     from sim_mjx.env import DualArmEnv
 
     cfg = _run_config(ckpt, cli_cfg)
@@ -94,48 +106,101 @@ def run_table2(out_dir: str | Path, *, ckpt: Optional[str] = None, episodes: Opt
     oracle_env = DualArmEnv(dataclasses.replace(sim, camera=cfg.sim.camera), scene=env.scene) \
         if sim.camera != cfg.sim.camera else env
     T = ticks or cfg.stream.ticks
-    comp = online.composer_for(env, T, ecfg.split, instructions, cfg.stream.skill_ticks)
+    comp = online.composer_for(env, T, ecfg.split, instructions, skill_ticks or cfg.stream.skill_ticks)
     B = batch or min(sim.num_envs, ecfg.episodes_per_family * len(families))
-    out = Path(out_dir)
-    (out / "logs").mkdir(parents=True, exist_ok=True)
-
     params, notes = None, []
     if learned:
         from arms_jax.policy import Policy
         probe_policy = Policy(cfg.policy, cfg.model, env.scene.num_slots, env.scene)
         params, notes = load_policy_params(ckpt, probe_policy)
+    return _Setup(cfg, ecfg, rows, env, oracle_env, comp, T, B, params, notes)
 
-    results, extra, failures = {}, {}, {}
-    for r in rows:
-        if r == baselines.ORACLE:
-            agent = baselines.make_agent(r, None, cfg.policy, cfg.model, None, env.scene)
-        else:
-            from arms_jax.policy import Policy
-            agent = baselines.make_agent(r, Policy, cfg.policy, cfg.model, params, env.scene, ecfg.split,
-                                         instructions)
+
+def _agent(st: _Setup, row: str, instructions: Optional[str]):
+    cfg = st.cfg
+    return baselines.make_agent(row, _policy_cls(row), cfg.policy, cfg.model, st.params, st.env.scene,
+                                st.ecfg.split, instructions)
+
+
+def _evaluate_rows(st: _Setup, out: Path, families: Sequence[str], instructions: Optional[str],
+                   keep_records: Sequence[str] = ()) -> tuple[dict, dict, dict, dict]:
+    """Every row of `st`: Online rollouts -> logs/<row>.jsonl, metrics, failure table.
+
+    Returns (results, extra run statistics, failures, {row: {record: [E, T] array}} for the
+    per-tick readouts named in `keep_records` that the row's agent records).
+    """
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    results, extra, failures, kept = {}, {}, {}, {}
+    for r in st.rows:
+        agent = _agent(st, r, instructions)
         t0 = time.perf_counter()
-        row_env = oracle_env if r == baselines.ORACLE else env
-        logs, stats = online.evaluate(row_env, agent, comp, ecfg, ticks=T, batch=B, families=families)
+        row_env = st.oracle_env if r == baselines.ORACLE else st.env
+        want = [k for k in keep_records if k in agent.record]
+        logs, stats = online.evaluate(row_env, agent, st.comp, st.ecfg, ticks=st.ticks, batch=st.batch,
+                                      families=families, keep_runs=bool(want))
         write_jsonl(out / "logs" / f"{slug(r)}.jsonl", logs)
-        results[r] = summarize(logs, ecfg)
-        failures[r] = failure_table(logs, ecfg)
+        results[r] = summarize(logs, st.ecfg)
+        failures[r] = failure_table(logs, st.ecfg)
         extra[r] = {"episodes": stats["episodes"], "episodes_per_s": stats["episodes_per_s"],
                     "wall_s": time.perf_counter() - t0, "nan_resets": stats["nan_resets"]}
-    meta = {"checkpoint": ckpt or "none (Oracle only)", "episodes per family": ecfg.episodes_per_family,
-            "ticks per episode": T, "split": ecfg.split, "instructions": instructions or "package templates",
-            "seed": ecfg.seed, **({"notes": "; ".join(notes)} if notes else {})}
+        if want:
+            kept[r] = {k: stats["records"][k] for k in want}
+    return results, extra, failures, kept
+
+
+def _meta(st: _Setup, ckpt: Optional[str], instructions: Optional[str]) -> dict:
     import jax
+    meta = {"checkpoint": ckpt or "none (Oracle only)", "episodes per family": st.ecfg.episodes_per_family,
+            "ticks per episode": st.ticks, "split": st.ecfg.split,
+            "instructions": instructions or "package templates", "seed": st.ecfg.seed,
+            **({"notes": "; ".join(st.notes)} if st.notes else {})}
     meta["device"] = str(jax.devices()[0])
+    return meta
+
+
+def run_table2(out_dir: str | Path, *, ckpt: Optional[str] = None, episodes: Optional[int] = None,
+               rows: Optional[Sequence[str]] = None, instructions: Optional[str] = None,
+               batch: Optional[int] = None, ticks: Optional[int] = None, families: Sequence[str] = ("A", "B", "C", "D"),
+               video: bool = True, cli_cfg=None) -> Path:
+    """Evaluate every requested row of Table 2 and write the report into `out_dir`; returns report.md."""
+    st = _setup(ckpt, episodes, rows, instructions, batch, ticks, families, cli_cfg)
+    out = Path(out_dir)
+    results, extra, failures, _ = _evaluate_rows(st, out, families, instructions)
+    meta = _meta(st, ckpt, instructions)
     vids = []
     if video:
         from eval import video as video_lib
-        vid_row = baselines.ARMS if baselines.ARMS in rows else rows[0]
-        vids = video_lib.family_videos(out, env, comp, ecfg, results_row=vid_row,
-                                       agent=(baselines.make_agent(vid_row, _policy_cls(vid_row), cfg.policy,
-                                                                   cfg.model, params, env.scene, ecfg.split,
-                                                                   instructions)),
-                                       ticks=T, families=families)
+        vid_row = baselines.ARMS if baselines.ARMS in st.rows else st.rows[0]
+        vids = video_lib.family_videos(out, st.env, st.comp, st.ecfg, results_row=vid_row,
+                                       agent=_agent(st, vid_row, instructions), ticks=st.ticks, families=families)
     return report.write_report(out, results, meta=meta, extra=extra, videos=vids, failures=failures)
+
+
+def run_long(out_dir: str | Path, *, ckpt: Optional[str] = None, episodes: Optional[int] = None,
+             rows: Optional[Sequence[str]] = None, instructions: Optional[str] = None,
+             batch: Optional[int] = None, minutes: float = 10.0, ticks: Optional[int] = None,
+             families: Sequence[str] = ("A", "B", "C", "D"), cli_cfg=None) -> Path:
+    """The long-stream suite (Table 3's last row): never-reset streams of `minutes` (>= 10 by default).
+
+    Each family's five skills are spread over the whole stream (stream.skill_ticks = ticks / 5), so a
+    guard set at the start fires minutes later and a recall asks about actions taken minutes before.
+    Retention = EAS on these streams; the memory's entries are recorded every tick to show they
+    stay bounded. Writes long.md, long_metrics.jsonl, memory_over_time.png and logs/.
+    """
+    cfg0 = _run_config(ckpt, cli_cfg)
+    T = ticks or int(round(minutes * 60.0 / cfg0.sim.ctrl_dt))
+    if T < cfg0.stream.ticks:  # spreading the skills thinner than the standard streams is the point
+        raise ConfigError(f"--minutes: a long stream must be at least stream.ticks = {cfg0.stream.ticks} ticks "
+                          f"({cfg0.stream.ticks * cfg0.sim.ctrl_dt / 60.0:.2f} min), got {T} ticks")
+    st = _setup(ckpt, episodes, rows, instructions, batch, T, families, cli_cfg, skill_ticks=max(1, T // 5))
+    out = Path(out_dir)
+    results, extra, failures, kept = _evaluate_rows(st, out, families, instructions,
+                                                    keep_records=("memory_valid",))
+    cap = int(st.cfg.policy.memory_capacity)
+    meta = {**_meta(st, ckpt, instructions), "stream minutes": round(T * st.env.cfg.ctrl_dt / 60.0, 2),
+            "skill_ticks": st.comp.skill_ticks, "memory capacity": cap}
+    return report.write_long_report(out, results, kept, meta=meta, extra=extra, failures=failures,
+                                    ctrl_dt=st.env.cfg.ctrl_dt)
 
 
 def _policy_cls(row: str):

@@ -103,3 +103,26 @@ def test_video_overlays_and_mp4(tmp_path):
     while cap.read()[0]:
         n += 1
     assert n == 5
+
+
+def test_long_report_retention_and_bounded_memory(tmp_path):
+    """Retention is the long streams' EAS; the memory line reports the peak of the per-tick record."""
+    cfg = EvalConfig()
+    results = {"Good": summarize(_logs(True), cfg), "Frozen": summarize(_logs(False), cfg)}
+    T = 1000
+    grow = np.minimum(np.arange(T) // 100, 6)[None].repeat(2, 0)      # [E, T], saturates at 6
+    records = {"Good": {"memory_valid": grow}}
+    path = report.write_long_report(tmp_path, results, records, meta={"memory capacity": 16, "seed": 0},
+                                    ctrl_dt=0.02)
+    text = path.read_text()
+    row = next(line for line in text.splitlines() if line.startswith("| Good |"))
+    cells = [c.strip() for c in row.split("|")[2:-1]]
+    assert cells[0] == "100.0" and cells[1] == "100.0" and cells[-1] == "6 / 16"
+    frozen = next(line for line in text.splitlines() if line.startswith("| Frozen |"))
+    assert [c.strip() for c in frozen.split("|")[2:-1]][-1] == "–"
+    recs = [json.loads(line) for line in (tmp_path / "long_metrics.jsonl").read_text().splitlines()]
+    over = next(r for r in recs if r["row"] == "Good" and r["family"] == "overall")
+    assert over["retention"] == over["EAS"] == 100.0 and over["memory_peak"] == 6
+    assert over["memory_final_mean"] == 6.0 and over["suite"] == "long"
+    img = cv2.imread(str(tmp_path / "memory_over_time.png"))
+    assert img is not None and img.shape[1] > 300

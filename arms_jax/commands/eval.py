@@ -1,4 +1,7 @@
-"""`arms eval --suite table2 --ckpt RUN`: every Table 2 row on families A–D, one report."""
+"""`arms eval --suite table2 --ckpt RUN`: every Table 2 row on families A–D, one report.
+
+`--suite long`: the same rows on >= 10-minute never-reset streams (retention, memory over time).
+"""
 from __future__ import annotations
 
 import argparse
@@ -8,7 +11,9 @@ HELP = "evaluate a trained run (every baseline, ARMS, every ablation, Oracle) an
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--suite", default="table2", help="evaluation suite (table2)")
+    p.add_argument("--suite", default="table2", help="evaluation suite: table2, or long (never-reset streams of "
+                   "--minutes, retention and memory size over time)")
+    p.add_argument("--minutes", type=float, default=10.0, help="stream length of --suite long (default 10)")
     p.add_argument("--ckpt", default=None, help="training run directory (RUN with config.json and checkpoints/); "
                    "without it only the Oracle row runs")
     p.add_argument("--device", choices=("cpu", "gpu"), default=None, help="JAX platform (default: JAX's choice)")
@@ -42,6 +47,14 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--episodes: expected an int >= 1, got {args.episodes}")
     if args.instructions is not None and not os.path.exists(args.instructions):
         raise ConfigError(f"--instructions: file {args.instructions} not found")
+    if args.suite == "long":
+        if not args.minutes > 0:
+            raise ConfigError(f"--minutes: expected a number > 0, got {args.minutes}")
+        path = suites.run_long(args.out, ckpt=args.ckpt, episodes=args.episodes, rows=args.rows,
+                               instructions=args.instructions, batch=args.batch, minutes=args.minutes,
+                               ticks=args.ticks, families=tuple(args.families), cli_cfg=getattr(args, "cfg", None))
+        print(f"report: {path}")
+        return 0
     path = suites.run_table2(args.out, ckpt=args.ckpt, episodes=args.episodes, rows=args.rows,
                              instructions=args.instructions, batch=args.batch, ticks=args.ticks,
                              families=tuple(args.families), video=not args.no_video,
