@@ -81,3 +81,24 @@ def test_check_section_errors(kw, needle):
         check_section(_Section(**kw), "s")
     assert needle in str(e.value)
     check_section(_Section(), "s")  # defaults are valid
+
+
+@pytest.mark.parametrize("env, want_flag", [
+    ({"JAX_PLATFORMS": "cpu"}, True),
+    ({"JAX_PLATFORMS": "cpu", "ARMS_CPU_FAST_COMPILE": "0"}, False),
+    ({"JAX_PLATFORMS": "cuda"}, False),
+    ({"JAX_PLATFORMS": "cpu", "XLA_FLAGS": "--xla_llvm_disable_expensive_passes=false"}, False),
+])
+def test_fast_cpu_compile_sets_flag_before_the_backend_starts(env, want_flag):
+    """A fresh process: the flag lands in XLA_FLAGS only on CPU-only runs that did not opt out,
+    never overrides a user's own setting, and the CPU backend accepts it."""
+    import subprocess
+    import sys
+    code = ("import os, jax; from arms_jax.plumbing import compile_cache as c; on = c.fast_cpu_compile(); "
+            "jax.devices('cpu') if os.environ['JAX_PLATFORMS'] == 'cpu' else None; "
+            "print(on, c.CPU_COMPILE_FLAG in os.environ.get('XLA_FLAGS', ''))")
+    clean = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "ARMS_CPU_FAST_COMPILE")}
+    out = subprocess.run([sys.executable, "-c", code], env={**clean, **env}, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == [str(want_flag), str(want_flag)]
