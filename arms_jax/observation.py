@@ -160,7 +160,7 @@ def track_completions(env, state, tracker: CompletionTracker) -> tuple[Completio
     rest_h = jnp.asarray(objects.class_table()["rest_half_height"])[info["slot_class"]]
     proprio = env.proprio(data)
     held = facts.held_by(scene, data, present, rest_h, jnp.stack([proprio[6], proprio[13]]))
-    contain = facts.containment(scene, data, present)
+    contain = facts.containment(scene, data, present, rest_h)
     holder = jnp.where(held >= 0, held, tracker.last_holder)
     landed = present & (held < 0) & (contain >= 0) & (holder >= 0)      # [S]
     per_arm = landed[None, :] & (holder[None, :] == jnp.arange(2)[:, None])   # [2, S]

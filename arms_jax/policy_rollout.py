@@ -82,7 +82,7 @@ def _tick_fn(env, policy: Policy, program, instr_ids, instr_mask, batched: bool)
         rec = dict(action=action, proprio=proprio, primitive=primitive, collision=collide, min_dist=min_dist,
                    event_valid=done["valid"], event_uid=done["uid"], event_class=done["class"],
                    event_dest=done["dest"], slot_obj=jnp.where(present, info["slot_uid"], -1),
-                   containment=facts.containment(scene, d1, present),
+                   containment=facts.containment(scene, d1, present, rest_h),
                    held_by=facts.held_by(scene, d1, present, rest_h, jnp.stack([proprio[6], proprio[13]])),
                    arm_speed=facts.arm_speed(scene, d1, prev_pinch), paused=paused)
         return state, rec, facts.pinch_points(scene, d1)

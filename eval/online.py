@@ -64,7 +64,7 @@ def world_facts(env, state, prev_pinch: jax.Array, primitive: jax.Array) -> tupl
     rest_h = jnp.asarray(objects.class_table()["rest_half_height"])[info["slot_class"]]
     proprio = state.obs["proprio"]
     f = Facts(slot_obj=jnp.where(present, info["slot_uid"], -1),
-              containment=facts.containment(scene, data, present),
+              containment=facts.containment(scene, data, present, rest_h),
               held_by=facts.held_by(scene, data, present, rest_h, jnp.stack([proprio[6], proprio[13]])),
               arm_speed=facts.arm_speed(scene, data, prev_pinch),
               min_dist=contacts.arm_distance(scene, env.model_for(info), data),

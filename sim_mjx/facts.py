@@ -14,7 +14,8 @@ from sim_mjx import language
 
 HOLD_RADIUS = 0.06     # object centre within this distance of a pinch point (m) ...
 HOLD_LIFT = 0.01       # ... and lifted this much above its resting height counts as held
-RIM_SLACK = 0.03       # an object whose centre is below the rim + this is inside a receptacle
+RIM_SLACK = 0.03       # an object whose centre is below the rim + this is inside a receptacle (or, if
+                       # taller, whose bottom at rest is below the rim: see `containment`)
 
 
 def receptacle_boxes(scene) -> tuple[np.ndarray, np.ndarray]:
@@ -29,12 +30,22 @@ def object_positions(scene, data) -> jax.Array:
     return data.xpos[jnp.asarray(scene.slot_body)]
 
 
-def containment(scene, data, present: jax.Array) -> jax.Array:
-    """i32[S]: receptacle index each present slot's object rests in, -1 for none (table, hand, absent)."""
+def containment(scene, data, present: jax.Array, rest_height: jax.Array | None = None) -> jax.Array:
+    """i32[S]: receptacle index each present slot's object rests in, -1 for none (table, hand, absent).
+
+    Inside = centre within the inner xy extents and centre below the rim + max(RIM_SLACK, the
+    class's resting half height). The second term is for objects taller than the slack: a
+    12 cm carton standing on the floor of the 2.4 cm-deep tray has its centre 3.6 cm above the
+    rim, yet it is in the tray; an object carried over a receptacle has its bottom at least the
+    expert's release clearance above the rim, so its centre is above both bounds.
+    rest_height: f32[S] resting centre height above the table of each slot's class (as for
+    `held_by`); None counts every object as RIM_SLACK tall.
+    """
     pos = object_positions(scene, data)
     c, h = (jnp.asarray(a) for a in receptacle_boxes(scene))
     inside_xy = jnp.all(jnp.abs(pos[:, None, :2] - c[None, :, :2]) <= h[None, :, :2], axis=-1)   # [S,R]
-    below_rim = pos[:, None, 2] <= (c[None, :, 2] + h[None, :, 2] + RIM_SLACK)
+    slack = RIM_SLACK if rest_height is None else jnp.maximum(RIM_SLACK, rest_height)[:, None]
+    below_rim = pos[:, None, 2] <= (c[None, :, 2] + h[None, :, 2] + slack)
     inside = inside_xy & below_rim & present[:, None]
     return jnp.where(inside.any(-1), jnp.argmax(inside, -1), -1).astype(jnp.int32)
 

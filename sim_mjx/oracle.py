@@ -12,7 +12,9 @@ policy must infer; the oracle turns that into behaviour and labels:
   priority tier first, then arrival), so a fired guard goes to the free arm
   while the foreground continues, and pending guards are served by tier
   under overload; feasibility is reach (object and destination within the
-  arm's radius);
+  arm's radius); a task both free arms could do goes to the nearer one, and an
+  arm still on its way to a lower-tier guard object turns to a more urgent
+  one (`_preempt`);
 * **serialization**: every tick the contact query runs on both arms'
   intended motion (`contacts.plan_distance`); on a predicted collision the
   arm that started later holds still until the path is clear;
@@ -30,6 +32,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from sim_mjx import contacts, expert, facts, language, objects, streams
 from sim_mjx.scene import ARM_X, ARM_Y
@@ -171,9 +174,12 @@ def _slot_of(slot_uid, uid) -> jax.Array:
     return jnp.where(hit.any(), jnp.argmax(hit), -1)
 
 
+def _arm_base(arm) -> jax.Array:
+    return jnp.array([jnp.where(arm == 0, -ARM_X, ARM_X), ARM_Y])
+
+
 def _reachable(cfg: OracleConfig, arm, xy) -> jax.Array:
-    base = jnp.array([jnp.where(arm == 0, -ARM_X, ARM_X), ARM_Y])
-    return jnp.linalg.norm(xy - base) <= cfg.reach
+    return jnp.linalg.norm(xy - _arm_base(arm)) <= cfg.reach
 
 
 def _shared(cfg: OracleConfig, xy, dest) -> jax.Array:
@@ -181,41 +187,132 @@ def _shared(cfg: OracleConfig, xy, dest) -> jax.Array:
     return (jnp.abs(xy[..., 0]) < cfg.shared_half_width) | (dest == streams.BIN)
 
 
-def _dispatch(cfg: OracleConfig, scene, os: OracleState, t, slot_uid, obj_pos, contain) -> tuple[OracleState, jax.Array]:
-    """Give each free arm its best feasible task. Returns (state, began bool[2]).
+def _task_geometry(scene, os: OracleState, slot_uid, obj_pos, contain):
+    """Per task row [NT]: its object's slot (-1 gone), xy [NT,2], the xy that decides reach [NT,2], in its dest.
 
-    Besides reach, one rule keeps the arms apart before the contact query has to:
-    while one arm works in the shared space (`_shared`), the other does not start
-    a task there. Holding an arm still on a predicted collision (in `tick`) is not
-    enough on its own, since the held arm can stand in the other's path.
+    An object resting in a receptacle is as reachable as the receptacle: the reach radius
+    partitions the table between the arms, and an arm that serves a receptacle reaches all of
+    it (a stow lands off-centre, or rolls, and must stay retrievable by a recall).
     """
     dest_xy = jnp.asarray(facts.receptacle_boxes(scene)[0][:, :2])
+    slots = jax.vmap(lambda u: _slot_of(slot_uid, u))(os.task_uid)
+    s = jnp.maximum(slots, 0)
+    xy = obj_pos[s, :2]
+    inside = contain[s]
+    reach_xy = jnp.where((inside >= 0)[:, None], dest_xy[jnp.maximum(inside, 0)], xy)
+    return slots, xy, reach_xy, inside == os.task_dest
+
+
+def _feasible(cfg: OracleConfig, scene, os: OracleState, arm, t, geom) -> jax.Array:
+    """bool[NT]: pending tasks arm `arm` may start now: released, object present and not yet in its
+    destination, object and destination within the arm's reach, and (`_dispatch`) not in the shared
+    space while the other arm works there."""
+    dest_xy = jnp.asarray(facts.receptacle_boxes(scene)[0][:, :2])
+    slots, xy, reach_xy, in_dest = geom
+    other = os.arm_task[1 - arm]
+    other_row = jnp.maximum(other, 0)
+    other_shared = (other >= 0) & _shared(cfg, os.task_xy[other_row], os.task_dest[other_row])
+    return (os.task_valid & (os.task_status == PENDING) & (os.task_release <= t) & (slots >= 0) & ~in_dest
+            & ~(other_shared & _shared(cfg, xy, os.task_dest))
+            & jax.vmap(lambda p: _reachable(cfg, arm, p))(reach_xy)
+            & jax.vmap(lambda d: _reachable(cfg, arm, dest_xy[d]))(os.task_dest))
+
+
+def _score(os: OracleState) -> jax.Array:
+    """i32[NT] dispatch order: spoken tier first, then arrival, then row."""
+    return os.task_prio * 100_000 - os.task_release * 10 - jnp.arange(NT)
+
+
+def _assign(os: OracleState, arm, row, go, xy, t) -> OracleState:
+    """Where `go`: arm `arm` starts task `row` (object at `xy` [NT,2]) at tick t with a new command id."""
+    return os._replace(
+        task_xy=os.task_xy.at[row].set(jnp.where(go, xy[row], os.task_xy[row])),
+        task_status=os.task_status.at[row].set(jnp.where(go, ACTIVE, os.task_status[row])),
+        task_arm=os.task_arm.at[row].set(jnp.where(go, arm, os.task_arm[row])),
+        task_start=os.task_start.at[row].set(jnp.where(go, t, os.task_start[row])),
+        arm_task=os.arm_task.at[arm].set(jnp.where(go, row, os.arm_task[arm])),
+        arm_cmd=os.arm_cmd.at[arm].add(go.astype(jnp.int32)),
+        arm_start=os.arm_start.at[arm].set(jnp.where(go, t, os.arm_start[arm])))
+
+
+def _preempt(cfg: OracleConfig, scene, os: OracleState, t, geom, held) -> tuple[OracleState, jax.Array]:
+    """At most one arm leaves a guard task for a more urgent one. Returns (state, began bool[2]).
+
+    Spoken tiers order the guards (family D): an arm still on its way to a lower-tier object
+    turns to the best higher-tier task that no free arm can take; its old task goes back to
+    pending. "On its way" = the object is not held yet (`held` i32[S], facts.held_by now: the
+    same fact that makes a grasp a served action) and transport has not begun. The urgent task
+    is assigned here, not left to `_dispatch`, so that freeing the arm cannot hand it to the
+    other arm while the freed one idles. The foreground is never preempted.
+    """
+    slots, xy = geom[0], geom[1]
+    transport = sum(cfg.expert.durations[:4])                 # reach, descend, close, lift
+    want, pick = [], []
+    for arm in range(2):
+        row = jnp.maximum(os.arm_task[arm], 0)
+        other_free = os.arm_task[1 - arm] < 0
+        urgent = (_feasible(cfg, scene, os, arm, t, geom) & (os.task_prio > os.task_prio[row])
+                  & ~(other_free & _feasible(cfg, scene, os, 1 - arm, t, geom)))
+        slot = slots[row]
+        on_its_way = (os.expert.arms.busy[arm] & (os.expert.arms.tau[arm] < transport)
+                      & ((slot < 0) | (held[jnp.maximum(slot, 0)] != arm)))
+        want.append((os.arm_task[arm] >= 0) & (os.task_kind[row] == streams.GUARD) & on_its_way & urgent.any())
+        pick.append(jnp.argmax(jnp.where(urgent, _score(os), jnp.iinfo(jnp.int32).min)))
+    want, pick = jnp.stack(want), jnp.stack(pick)
+    rows = jnp.maximum(os.arm_task, 0)
+    # both could: the one on the less urgent task (ties: the left arm)
+    arm = jnp.where(want[0] & want[1], jnp.where(os.task_prio[rows[1]] < os.task_prio[rows[0]], 1, 0),
+                    jnp.where(want[0], 0, 1))
+    go = want.any()
+    row = rows[arm]
+    arms = os.expert.arms
+    os = os._replace(
+        task_status=os.task_status.at[row].set(jnp.where(go, PENDING, os.task_status[row])),
+        task_arm=os.task_arm.at[row].set(jnp.where(go, -1, os.task_arm[row])),
+        task_start=os.task_start.at[row].set(jnp.where(go, -1, os.task_start[row])),
+        # the expert accepts the new command from where the arm is commanded now (expert._arm_step)
+        expert=dataclasses.replace(os.expert, arms=dataclasses.replace(
+            arms, busy=arms.busy.at[arm].set(arms.busy[arm] & ~go))))
+    return _assign(os, arm, pick[arm], go, xy, t), jnp.zeros((2,), bool).at[arm].set(go)
+
+
+def _dispatch(cfg: OracleConfig, scene, os: OracleState, t, geom) -> tuple[OracleState, jax.Array]:
+    """Give each free arm its best feasible task. Returns (state, began bool[2]).
+
+    Besides reach, two rules keep the arms apart before the contact query has to:
+    while one arm works in the shared space (`_shared`), the other does not start
+    a task there; and a task both free arms could do goes to the arm whose base is
+    nearer the object, since reaching across the table sweeps through the other
+    arm's space, where an idle arm stands at home (the contact query only holds a
+    busy arm). Holding an arm still on a predicted collision (in `tick`) is not
+    enough on its own, since the held arm can stand in the other's path.
+    """
+    _, xy, _, _ = geom
+    dist = jnp.stack([jnp.linalg.norm(xy - _arm_base(a), axis=-1) for a in range(2)], -1)   # [NT,2]
     began = jnp.zeros((2,), bool)
     for arm in range(2):
         free = os.arm_task[arm] < 0
-        slots = jax.vmap(lambda u: _slot_of(slot_uid, u))(os.task_uid)
-        xy = obj_pos[jnp.maximum(slots, 0), :2]
-        in_dest = contain[jnp.maximum(slots, 0)] == os.task_dest
-        other = os.arm_task[1 - arm]
-        other_row = jnp.maximum(other, 0)
-        other_shared = (other >= 0) & _shared(cfg, os.task_xy[other_row], os.task_dest[other_row])
-        ok = (os.task_valid & (os.task_status == PENDING) & (os.task_release <= t) & (slots >= 0) & ~in_dest
-              & ~(other_shared & _shared(cfg, xy, os.task_dest))
-              & jax.vmap(lambda p: _reachable(cfg, arm, p))(xy)
-              & jax.vmap(lambda d: _reachable(cfg, arm, dest_xy[d]))(os.task_dest))
-        score = os.task_prio * 100_000 - os.task_release * 10 - jnp.arange(NT)
-        best = jnp.argmax(jnp.where(ok, score, jnp.iinfo(jnp.int32).min))
+        other_free = os.arm_task[1 - arm] < 0
+        ok = (_feasible(cfg, scene, os, arm, t, geom)
+              & ~(other_free & _feasible(cfg, scene, os, 1 - arm, t, geom) & (dist[:, 1 - arm] < dist[:, arm])))
+        best = jnp.argmax(jnp.where(ok, _score(os), jnp.iinfo(jnp.int32).min))
         go = free & ok.any()
-        os = os._replace(
-            task_xy=os.task_xy.at[best].set(jnp.where(go, xy[best], os.task_xy[best])),
-            task_status=os.task_status.at[best].set(jnp.where(go, ACTIVE, os.task_status[best])),
-            task_arm=os.task_arm.at[best].set(jnp.where(go, arm, os.task_arm[best])),
-            task_start=os.task_start.at[best].set(jnp.where(go, t, os.task_start[best])),
-            arm_task=os.arm_task.at[arm].set(jnp.where(go, best, os.arm_task[arm])),
-            arm_cmd=os.arm_cmd.at[arm].add(go.astype(jnp.int32)),
-            arm_start=os.arm_start.at[arm].set(jnp.where(go, t, os.arm_start[arm])))
+        os = _assign(os, arm, best, go, xy, t)
         began = began.at[arm].set(go)
     return os, began
+
+
+def _footprint_radius(scene) -> np.ndarray:
+    """f32[S]: the largest horizontal radius, at any yaw, of the classes each slot's kind hosts (m)."""
+    def radius(c):
+        if c.kind == "box":
+            return float(np.hypot(c.size[0], c.size[1]))
+        return float(c.size[0])                                   # sphere, capsule radius, hull rim
+    return np.array([max(radius(c) for c in objects.CLASSES if c.kind == k) for k in scene.slot_kind],
+                    np.float32)
+
+
+DROP_WALL_GAP = 0.01    # m kept between a dropped object's footprint and the receptacle's inner wall
 
 
 def drop_targets(scene, arm, slot, dest, contain) -> tuple[jax.Array, jax.Array]:
@@ -224,7 +321,9 @@ def drop_targets(scene, arm, slot, dest, contain) -> tuple[jax.Array, jax.Array]
     Objects do not all aim at the centre (a second cup would land on the first,
     and two arms would meet over the bin): each drop goes to one half of the
     receptacle's long side, the arm's own side first, the other half when an
-    odd number of objects already rests there. Long (capsule) objects keep the
+    odd number of objects already rests there. The offset from the centre is
+    half the half-length, less where the object's footprint would then reach
+    the wall (a 9 cm sponge in the 20 cm tray). Long (capsule) objects keep the
     centre and lie along the diagonal, the only line they fit on.
     """
     per_dest = [expert.receptacle_command(scene, 0, n) for n in language.RECEPTACLES]
@@ -234,7 +333,8 @@ def drop_targets(scene, arm, slot, dest, contain) -> tuple[jax.Array, jax.Array]
     count = jnp.sum(contain == dest)
     side = jnp.where(arm == 0, -1.0, 1.0) * jnp.where(count % 2 == 0, 1.0, -1.0)
     long = jnp.asarray([k == "capsule" for k in scene.slot_kind])[slot]
-    return target.at[0].add(jnp.where(long, 0.0, 0.5 * half_x * side)), axis
+    offset = jnp.clip(half_x - jnp.asarray(_footprint_radius(scene))[slot] - DROP_WALL_GAP, 0.0, 0.5 * half_x)
+    return target.at[0].add(jnp.where(long, 0.0, offset * side)), axis
 
 
 def _commands(scene, os: OracleState, slot_uid, contain) -> expert.Command:
@@ -295,10 +395,16 @@ def tick(env, cfg: OracleConfig, state, os: OracleState, program: streams.Stream
     model = env.model_for(state.info)
     slot_uid = jnp.where(state.info["slot_present"], state.info["slot_uid"], -1)
     obj_pos = facts.object_positions(scene, data)
-    contain = facts.containment(scene, data, state.info["slot_present"])
+    rest_h = jnp.asarray(objects.class_table()["rest_half_height"])[state.info["slot_class"]]
+    contain = facts.containment(scene, data, state.info["slot_present"], rest_h)
 
     os = _open_tasks(os, program, t, slot_uid)
-    os, began = _dispatch(cfg, scene, os, t, slot_uid, obj_pos, contain)
+    geom = _task_geometry(scene, os, slot_uid, obj_pos, contain)
+    grip = state.obs["proprio"][jnp.array([6, 13])]
+    held = facts.held_by(scene, data, state.info["slot_present"], rest_h, grip)
+    os, turned = _preempt(cfg, scene, os, t, geom, held)
+    os, began = _dispatch(cfg, scene, os, t, geom)
+    began = began | turned
     cmds = _commands(scene, os, slot_uid, contain)
     action, new_ex, info = expert.expert_step(scene, model, data, os.expert, cmds, cfg.expert)
 
@@ -373,7 +479,7 @@ def tick(env, cfg: OracleConfig, state, os: OracleState, program: streams.Stream
         arm_mode=mode, arm_slot=arm_slot, arm_dest=jnp.where(has, os.task_dest[arm_rows], -1),
         event_valid=ev_valid & busy, event_uid=ev_uid, event_class=ev_class, event_dest=ev_dest,
         slot_obj=jnp.where(present, state.info["slot_uid"], -1),
-        containment=facts.containment(scene, d1, present),
+        containment=facts.containment(scene, d1, present, rest_h),
         held_by=facts.held_by(scene, d1, present, rest_h, jnp.stack([proprio[6], proprio[13]])),
         arm_speed=facts.arm_speed(scene, d1, os.prev_pinch), paused=paused,
         rgb=seen[0].get("rgb"), depth=seen[0].get("depth"), seg=seen[1])

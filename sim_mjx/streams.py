@@ -21,9 +21,9 @@ The four families of the Online protocol (paper §3.7):
   an identical one on the table; "put the <item> you moved into the bin"
   refers to the one the robot displaced, not the one in view.
 * **D** overload: the foreground keeps one arm busy and a guard keeps the
-  other busy when two more objects appear, within reach of both arms, under
-  two guards of different spoken priority; the higher tier must be served
-  first by whichever arm frees up.
+  other busy (holding its object) when two more objects appear, within reach
+  of both arms, under two guards of different spoken priority; the higher
+  tier must be served first by whichever arm frees up.
 
 Slots host one geom kind each (`Scene.slot_kind`), so each role of a family
 draws its class from the classes of its slot's kind.
@@ -295,7 +295,10 @@ def _family_d(key, comp: Composer) -> StreamProgram:
     s1, c1 = _fruit_slot_and_class(b, kind_pick, 0)
     s2, c2 = _fruit_slot_and_class(b, ~kind_pick, 1)
     t1 = _uniform_int(b.split(), comp.skill_ticks // 13, comp.skill_ticks // 4)
-    t2 = t1 + _uniform_int(b.split(), comp.skill_ticks // 6, comp.skill_ticks // 3)
+    # The late objects come while the guard arm *holds* the first fruit (its grasp ends about a third
+    # of a skill after t1, its retreat about 5/6 of one): earlier, that arm would merely be on its way,
+    # a lower-tier fruit not yet being served, and the staged "both arms busy" would not hold.
+    t2 = t1 + _uniform_int(b.split(), comp.skill_ticks // 2, 3 * comp.skill_ticks // 5)
     t3 = t2 + _uniform_int(b.split(), comp.skill_ticks // 50, comp.skill_ticks // 6)
     b.place(s1, c1, t1, "right")
     # the two late objects sit where either arm reaches them, and both go to the bin, so whichever

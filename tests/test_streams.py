@@ -103,6 +103,9 @@ def test_family_d_two_guards_with_distinct_tiers_pending_together(programs):
         assert len(guards) == 2 and set(p.in_priority[i, guards].tolist()) == {1, 2}
         late = sorted(p.ev_tick[i][p.ev_valid[i]])[-2:]
         assert late[1] - late[0] < COMP.skill_ticks  # the last two arrive while both arms are busy
+        # ... and after the guard arm has grasped the first fruit (a third of a skill), before it is done
+        t1 = int(p.ev_tick[i][2])
+        assert t1 + COMP.skill_ticks // 2 <= late[0] and late[1] <= t1 + 4 * COMP.skill_ticks // 5
 
 
 def test_instructions_render_both_splits(programs):
