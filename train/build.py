@@ -118,21 +118,27 @@ class Builder:
         self._run = jax.jit(jax.vmap(lambda s, o, p: oracle.run(env, ocfg, s, o, p, CHUNK_TICKS)),
                             donate_argnums=(0, 1))
 
-    def rollout(self, ids: list[int], seed: int, on_chunk=None):
-        """Roll out streams `ids` (len <= batch; padded by repeating the first). Returns (programs, recs, os)."""
+    def rollout(self, ids: list[int], seed: int, on_chunk=None, to_host: bool = True):
+        """Roll out streams `ids` (len <= batch; padded by repeating the first). Returns (programs, recs, os).
+
+        to_host=False keeps everything on the device (chunks are concatenated there; train.live
+        cuts windows from it without a host round trip); True returns numpy, one transfer per chunk.
+        """
         pad = ids + [ids[0]] * (self.batch - len(ids))
         progs = programs_for(pad, seed, self.comp)
         keys = jnp.stack([jax.random.fold_in(stream_key(seed, i), 1) for i in pad])
         state, os = self._start(keys)
         chunks = []
         n_chunks = -(-self.comp.length // CHUNK_TICKS)
+        move = (lambda t: jax.tree.map(np.asarray, t)) if to_host else (lambda t: t)  # noqa: E731
+        cat = np.concatenate if to_host else jnp.concatenate
         for c in range(n_chunks):
             state, os, recs = self._run(state, os, progs)
-            chunks.append(jax.tree.map(np.asarray, recs))
+            chunks.append(move(recs))
             if on_chunk:  # ticks of this chunk that belong to the episode, for every real stream
                 on_chunk(min(CHUNK_TICKS, self.comp.length - c * CHUNK_TICKS) * len(ids))
-        recs = jax.tree.map(lambda *xs: np.concatenate(xs, axis=1)[:, :self.comp.length], *chunks)
-        return jax.tree.map(np.asarray, progs), recs, jax.tree.map(np.asarray, os)
+        recs = jax.tree.map(lambda *xs: cat(xs, axis=1)[:, :self.comp.length], *chunks)
+        return move(progs), recs, move(os)
 
 
 def build(out_dir: str | Path, cfg, *, streams_n: int, batch: int = 8, seed: int = 0,

@@ -32,6 +32,10 @@ class DataConfig:
     strict: bool = False                                 # a bad shard fails the run instead of being skipped
     # Normalisation statistics (train/normalize.py): rows kept for exact quantiles.
     norm_reservoir: int = ranged(100_000, lo=1)
+    # Live source (train/live.py, `arms train --source live`): oracle streams generated per pool
+    # on the device, and how many micro-batches are cut from one pool before the next is generated.
+    live_streams: int = ranged(8, lo=1)
+    live_reuse: int = ranged(50, lo=1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,8 +89,23 @@ class TrainConfig:
     log_every: int = ranged(10, lo=1)                   # metrics read back from the device every N steps
     nan_patience: int = ranged(5, lo=1)                 # this many non-finite steps in a row stop the run
     fsdp: int = ranged(1, lo=1)                         # size of the mesh's 'fsdp' axis (params sharded on it)
+    # DAgger (train/dagger.py, `arms train --dagger K`): K rounds, each rolls out the current policy on
+    # `dagger_episodes` fresh streams, relabels the visited states with the oracle and adds them to an
+    # aggregate of at most `dagger_buffer` streams; after round 1 a fraction `dagger_mix` of every batch
+    # comes from the aggregate, the rest from the round-0 source. The `steps` are split evenly over
+    # the K + 1 phases, so a DAgger run trains on as many samples as plain behaviour cloning.
+    dagger_rounds: int = ranged(0, lo=0)
+    dagger_episodes: int = ranged(8, lo=1)
+    dagger_buffer: int = ranged(64, lo=1)
+    dagger_mix: float = ranged(0.5, lo=0.0, hi=1.0)
 
     def validate(self) -> None:
+        if self.dagger_rounds and self.steps < self.dagger_rounds + 1:
+            raise ConfigError(f"train.steps: expected >= train.dagger_rounds + 1 ({self.dagger_rounds + 1}: "
+                              f"one phase per round), got {self.steps}")
+        if self.dagger_rounds and self.dagger_buffer < self.dagger_episodes:
+            raise ConfigError(f"train.dagger_buffer: expected >= train.dagger_episodes ({self.dagger_episodes}), "
+                              f"got {self.dagger_buffer}")
         if self.batch_size % self.grad_accum:
             raise ConfigError(f"train.grad_accum: expected a divisor of train.batch_size "
                               f"({self.batch_size}), got {self.grad_accum}")

@@ -19,6 +19,20 @@ position inside the segment; the step's key is fold_in(seed key, k). So
 "N steps, resume, N more" gives the same parameters bit for bit as 2N in one
 go (same configs, same device setup).
 
+Data sources. `train(cfg, data_dir, ...)` reads an MCAP dataset folder
+(`McapSource`); `train(cfg, None, ..., source=src)` reads any object with the
+same surface: `spec()`, `vocab`, `fingerprint`, `stats(capacity)`,
+`batches(start)` (an object with next() / close() whose k-th next() is
+micro-batch start + k), `val_batches(micro_batch, limit)` (a list, or None)
+-- `train.live.LiveSource` generates oracle streams on the device,
+`train.dagger.DaggerSource` aggregates relabelled policy rollouts. A source
+may also have `boundaries` (update steps), `advance(step, state, log)` (called
+once the update `step` in boundaries is done, before the next one; a
+checkpoint is saved right after it, so a checkpoint at a boundary step is
+always one taken after the advance) and `checkpoint_tree()` /
+`restore_tree(tree, step)` (its own state, saved in every checkpoint as the
+tree "source").
+
 Non-finite loss: the step is skipped (params unchanged, counted in
 `skipped`); `train.nan_patience` in a row stop the run with a
 NonFiniteLossError naming the steps and the last good checkpoint.
@@ -128,40 +142,78 @@ class _TrainBatches:
             self.loader.close()
 
 
-def validate_params(steps: step_lib.Steps, params: Any, data_dir: Path, cfg: config_lib.RunConfig,
+class McapSource:
+    """An ARMS dataset folder (train/dataset.py) read through train.data.Loader (see the module docstring)."""
+
+    kind = "mcap"
+
+    def __init__(self, data_dir: str | Path, cfg: config_lib.RunConfig, micro_batch: int, segment_len: int):
+        self.data_dir, self.cfg, self.mb, self.seg_len = Path(data_dir), cfg, micro_batch, segment_len
+        self.index = ds.load_index(self.data_dir)
+        self.fingerprint = self.index["fingerprint"]
+        probe = Loader(self.data_dir, cfg.data, batch_size=micro_batch, split="train")
+        self._spec, self.vocab = probe.spec(), probe.vocab
+        probe.close()
+
+    def spec(self) -> dict:
+        return self._spec
+
+    def stats(self, capacity: int) -> dict[str, normalize.NormStats]:
+        return dataset_stats(self.data_dir, self.index, capacity)
+
+    def batches(self, start: int) -> _TrainBatches:
+        return _TrainBatches(self.data_dir, self.cfg, self.mb, self.seg_len, start)
+
+    def val_batches(self, micro_batch: int, limit: int) -> Optional[list]:
+        try:
+            loader = Loader(self.data_dir, self.cfg.data, batch_size=micro_batch, split="val", epochs=1,
+                            shuffle=False)
+        except DataError:
+            return None
+        out = []
+        with loader:
+            for batch in loader:
+                if len(out) >= limit:
+                    break
+                out.append(batch)
+        return out
+
+
+def validate_params(steps: step_lib.Steps, params: Any, source: Any, cfg: config_lib.RunConfig,
                     micro_batch: int, norm: dict) -> Optional[dict]:
-    """Mean metrics over up to train.eval_batches batches of the val split (None if it is empty)."""
-    try:
-        loader = Loader(data_dir, cfg.data, batch_size=micro_batch, split="val", epochs=1, shuffle=False)
-    except DataError:
+    """Mean metrics over up to train.eval_batches batches of the source's validation data (None if none)."""
+    batches = source.val_batches(micro_batch, cfg.train.eval_batches)
+    if not batches:
         return None
     key = jax.random.PRNGKey(cfg.train.seed + 1)  # the same flow noise every pass: comparable curves
     sums: dict[str, float] = {}
-    with loader:
-        for i, batch in enumerate(loader):
-            if i >= cfg.train.eval_batches:
-                break
-            out = jax.device_get(steps.evaluate(params, step_lib.put_batch(batch, steps.mesh), norm, key))
-            for k, v in out.items():
-                sums[k] = sums.get(k, 0.0) + float(v)
+    for batch in batches:
+        out = jax.device_get(steps.evaluate(params, step_lib.put_batch(batch, steps.mesh), norm, key))
+        for k, v in out.items():
+            sums[k] = sums.get(k, 0.0) + float(v)
     n = sums.pop("samples", 0.0)
     return {k: v / n for k, v in sums.items()} if n else None
 
 
 # ----------------------------------------------------------------------------- the run
 
-def train(cfg: config_lib.RunConfig, data_dir: str | Path, run_dir: str | Path, *, resume: bool = False,
+def train(cfg: config_lib.RunConfig, data_dir: Optional[str | Path], run_dir: str | Path, *, resume: bool = False,
           stop_at: Optional[int] = None, batch_hook: Optional[Callable[[int, dict], dict]] = None,
-          devices: Optional[list] = None, progress: Optional[bool] = None) -> RunResult:
-    """Train `cfg` on the dataset in `data_dir`, writing into `run_dir`.
+          devices: Optional[list] = None, progress: Optional[bool] = None,
+          source: Optional[Callable[[int, int], Any]] = None) -> RunResult:
+    """Train `cfg` on the dataset in `data_dir` (or on `source`), writing into `run_dir`.
 
     resume: continue from the latest checkpoint of run_dir (its config must match, except
     RESUMABLE_CHANGES). stop_at: stop (with a checkpoint) after this many steps, as an
     interrupted run would. batch_hook(micro_step, batch) -> batch: a test hook to alter
     host batches (e.g. poison one). devices: mesh devices (default all).
+    source(micro_batch, segment_len) -> a data source (see the module docstring) instead of
+    the dataset folder; data_dir is then unused (None).
     """
     config_lib.validate(cfg)
-    data_dir, run_dir = Path(data_dir), Path(run_dir)
+    if source is None and data_dir is None:
+        raise ConfigError("--data: expected a dataset folder (or a live source: --source live)")
+    run_dir = Path(run_dir)
     tcfg, mcfg = cfg.train, cfg.model
     ckpt_dir = run_dir / CKPT_DIR
     have = checkpoint.latest(ckpt_dir)
@@ -177,16 +229,15 @@ def train(cfg: config_lib.RunConfig, data_dir: str | Path, run_dir: str | Path, 
     run_dir.mkdir(parents=True, exist_ok=True)
     config_lib.save(cfg, run_dir / "config.json")
 
-    index = ds.load_index(data_dir)
     k_acc = tcfg.grad_accum
     micro_batch = tcfg.batch_size // k_acc
     mesh = mesh_lib.make_mesh(tcfg.fsdp, devices)
     mesh_lib.check_batch(micro_batch, mesh, "train.batch_size / train.grad_accum")
-    probe = Loader(data_dir, cfg.data, batch_size=micro_batch, split="train")
-    spec = probe.spec()
+    src = (McapSource(data_dir, cfg, micro_batch, tcfg.checkpoint_every * k_acc) if source is None
+           else source(micro_batch, tcfg.checkpoint_every * k_acc))
+    spec = src.spec()
     B.check_shapes(spec, mcfg)
-    tables = B.make_tables(probe.vocab, cfg.policy, mcfg, B.num_slots_of(spec))
-    probe.close()
+    tables = B.make_tables(src.vocab, cfg.policy, mcfg, B.num_slots_of(spec))
 
     opt = step_lib.make_optimizer(tcfg)
     # The policy's params tree, its action quantiles set from the dataset (frozen: train.batch.FROZEN).
@@ -198,12 +249,17 @@ def train(cfg: config_lib.RunConfig, data_dir: str | Path, run_dir: str | Path, 
     last_ckpt: Optional[Path] = None
     if resume:
         like = jax.tree.map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), shape, shardings)
-        ck = checkpoint.restore(ckpt_dir, like={"state": like}, fingerprint=index["fingerprint"])
+        trees = {"state": like}
+        if hasattr(src, "checkpoint_tree"):
+            trees["source"] = jax.eval_shape(src.checkpoint_tree)
+        ck = checkpoint.restore(ckpt_dir, like=trees, fingerprint=src.fingerprint)
         state, last_ckpt = ck.trees["state"], ck.path
+        if hasattr(src, "restore_tree"):
+            src.restore_tree(ck.trees["source"], ck.step)
         stats = normalize.stats_from_json(ck.norm_stats)
         _truncate_metrics(run_dir / METRICS, ck.step)
     else:
-        stats = dataset_stats(data_dir, index, cfg.data.norm_reservoir)
+        stats = src.stats(cfg.data.norm_reservoir)
         state = jax.jit(fresh, out_shardings=shardings)(stats["action"])
     stats_json = normalize.stats_to_json(stats)
     atomic_write_json(run_dir / "norm_stats.json", stats_json)
@@ -211,12 +267,15 @@ def train(cfg: config_lib.RunConfig, data_dir: str | Path, run_dir: str | Path, 
 
     start = int(state.step) // k_acc
     end = tcfg.steps if stop_at is None else min(tcfg.steps, int(stop_at))
-    batches = _TrainBatches(data_dir, cfg, micro_batch, tcfg.checkpoint_every * k_acc, int(state.step))
+    batches = src.batches(int(state.step))
+    boundaries = set(getattr(src, "boundaries", ()))
 
     def save(step: int) -> Path:
-        return checkpoint.save(ckpt_dir, step, {"state": state, "rng": jax.random.PRNGKey(tcfg.seed)},
-                               config=config_lib.to_dict(cfg), norm_stats=stats_json,
-                               fingerprint=index["fingerprint"], keep=tcfg.keep_checkpoints)
+        trees = {"state": state, "rng": jax.random.PRNGKey(tcfg.seed)}
+        if hasattr(src, "checkpoint_tree"):
+            trees["source"] = src.checkpoint_tree()
+        return checkpoint.save(ckpt_dir, step, trees, config=config_lib.to_dict(cfg), norm_stats=stats_json,
+                               fingerprint=src.fingerprint, keep=tcfg.keep_checkpoints)
 
     log = JsonlWriter(run_dir / METRICS)
     pbar = bar(total=tcfg.steps, initial=start, desc="train", unit="step",
@@ -267,12 +326,18 @@ def train(cfg: config_lib.RunConfig, data_dir: str | Path, run_dir: str | Path, 
                 absorb(*pending)
                 pending = None
             if u % tcfg.eval_every == 0 or u == end:
-                val = validate_params(steps, optim.ema_params(state.opt_state, state.params), data_dir, cfg,
+                val = validate_params(steps, optim.ema_params(state.opt_state, state.params), src, cfg,
                                       micro_batch, norm)
                 if val is not None:
                     last_val = val
                     log.write(dict(val, split="val", step=u))
-            if u % tcfg.checkpoint_every == 0 or u == end:
+            if u in boundaries and u < tcfg.steps:
+                if pending is not None:
+                    absorb(*pending)
+                    pending = None
+                src.advance(u, state, log)   # e.g. a DAgger round: roll out the current policy
+                last_ckpt = save(u)
+            elif u % tcfg.checkpoint_every == 0 or u == end:
                 last_ckpt = save(u)
         if pending is not None:
             absorb(*pending)

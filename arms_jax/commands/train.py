@@ -1,21 +1,54 @@
-"""`arms train`: train a policy on an ARMS dataset folder (see train/loop.py for the run directory)."""
+"""`arms train`: train a policy on an ARMS dataset folder, on live oracle streams, or by DAgger (see train/loop.py)."""
 from __future__ import annotations
 
 import argparse
 import sys
 
-HELP = ("train the ARMS policy on a dataset: --data DIR --out RUN [--steps N] [--resume]; "
+HELP = ("train the ARMS policy: --data DIR or --source live, --out RUN [--steps N] [--dagger K] [--resume]; "
         "progress bar, metrics.jsonl, validation, checkpoints")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", required=True, metavar="DIR", help="dataset folder (with index.json)")
+    p.add_argument("--data", default=None, metavar="DIR", help="dataset folder (with index.json); "
+                   "not needed with --source live")
+    p.add_argument("--source", choices=("mcap", "live"), default=None,
+                   help="mcap: the --data folder (default); live: oracle streams generated on the device "
+                        "(train/live.py, data.live_streams per pool), no dataset on disk")
+    p.add_argument("--dagger", type=int, default=None, metavar="K",
+                   help="K DAgger rounds (train/dagger.py): the steps are split into K+1 phases; after each "
+                        "phase the policy is rolled out, relabelled by the oracle and aggregated "
+                        "(overrides train.dagger_rounds)")
     p.add_argument("--out", required=True, metavar="RUN", help="run directory (created if missing)")
     p.add_argument("--steps", type=int, default=None, help="optimizer steps in total (overrides train.steps)")
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in RUN")
     p.add_argument("--stop-at", type=int, default=None, metavar="STEP",
                    help="stop (with a checkpoint) after STEP steps; resume later with --resume")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def make_source(cfg, source: str, data: str | None, run_dir: str, progress):
+    """The `loop.train(source=...)` factory for --source / --dagger (None: the plain --data path)."""
+    from arms_jax.plumbing.errors import ConfigError
+    from train import loop
+    if source == "mcap" and data is None:
+        raise ConfigError("--data: expected a dataset folder with --source mcap")
+    if source == "live" and data is not None:
+        raise ConfigError("--data: not used with --source live (the oracle generates the streams); drop one")
+    if source != "live" and data is None:
+        raise ConfigError("--data: expected a dataset folder (or --source live)")
+    dagger = cfg.train.dagger_rounds > 0
+    if source != "live" and not dagger:
+        return None
+
+    def factory(micro_batch: int, segment_len: int):
+        from train import live
+        base = (live.LiveSource(cfg, batch_size=micro_batch, progress=progress) if source == "live"
+                else loop.McapSource(data, cfg, micro_batch, segment_len))
+        if not dagger:
+            return base
+        from train import dagger as dagger_lib
+        return dagger_lib.DaggerSource(cfg, base, run_dir, micro_batch, progress=progress)
+    return factory
 
 
 def run(args: argparse.Namespace) -> int:
@@ -26,9 +59,13 @@ def run(args: argparse.Namespace) -> int:
     cfg = args.cfg
     if args.steps is not None:
         cfg = config.override(cfg, {"train.steps": args.steps})
+    if args.dagger is not None:
+        cfg = config.override(cfg, {"train.dagger_rounds": args.dagger})
     compile_cache.enable()
+    progress = False if args.no_progress else None
+    source = make_source(cfg, args.source or "mcap", args.data, args.out, progress)
     result = loop.train(cfg, args.data, args.out, resume=args.resume, stop_at=args.stop_at,
-                        progress=False if args.no_progress else None)
+                        progress=progress, source=source)
     val = result.last_val or {}
     line = f"arms train: step {result.step}, skipped {result.skipped} non-finite steps"
     if "total" in val:

@@ -1,0 +1,201 @@
+"""Live batches (train/live.py) and DAgger relabelling (train/dagger.py).
+
+Fast tests use fake oracle records (no physics): the live windows equal the Loader's,
+field for field, for the same streams; `dagger.sync` rebuilds the oracle's bookkeeping
+from what the policy did. The slow tests run the real oracle / policy rollouts.
+"""
+from __future__ import annotations
+
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from arms_jax import config
+from sim_mjx import oracle, streams
+from tests.train_fixtures import DATA, composer, fake_rollout, tiny_cfg
+from train import build, live, mcap_io
+from train import dataset as ds
+from train.data import Loader
+
+TICKS, NSTREAMS = 40, 4
+
+
+@pytest.fixture(scope="module")
+def fake(tmp_path_factory):
+    """The same fake streams as an MCAP dataset and as a StreamPool."""
+    path = tmp_path_factory.mktemp("live_ds")
+    cfg = config.to_dict(config.preset("tiny"))
+    comp = composer(TICKS)
+    os_ = jax.tree.map(np.asarray, oracle.init(types.SimpleNamespace(home_qpos14=np.zeros(14))))
+    progs, recs = [], []
+    for i in range(NSTREAMS):
+        prog = jax.tree.map(np.asarray, streams.compose(build.stream_key(0, i), build.stream_family(i), comp))
+        rec = fake_rollout(prog, i, TICKS)
+        mcap_io.write_stream(ds.shard_path(path, build.stream_id(i)), build.to_record(i, 0, prog, rec, os_, cfg))
+        progs.append(prog)
+        recs.append(rec)
+    ds.build_index(path, val_fraction=0.0)
+    stack = lambda xs: jax.tree.map(lambda *a: np.stack(a), *xs)  # noqa: E731
+    progs, recs = stack(progs), stack(recs)
+    dcfg = tiny_cfg().data
+    ids, mask = live.encode_instructions(progs, dcfg.instr_len)
+    pool = live.pool_from_records(recs, progs, ids, mask, np.arange(NSTREAMS))
+    return path, pool, dcfg
+
+
+def test_live_windows_equal_the_loaders(fake):
+    path, pool, dcfg = fake
+    loader = Loader(path, dcfg, batch_size=8, split=None, seed=3)
+    spec = loader.spec()
+    batch = next(iter(loader))
+    loader.close()
+    es = jnp.asarray(batch["stream"])   # split=None: Loader index i is stream i, as in the pool
+    got = jax.device_get(live.cut_batch(pool, es, jnp.asarray(batch["tick"]), dcfg, loader.vocab))
+    # same fields, shapes and dtypes
+    flat_spec = dict(jax.tree_util.tree_flatten_with_path(spec, is_leaf=lambda x: isinstance(x, tuple))[0])
+    flat_got = dict(jax.tree_util.tree_flatten_with_path(got)[0])
+    assert set(map(jax.tree_util.keystr, flat_spec)) == set(map(jax.tree_util.keystr, flat_got))
+    for p, (shape, dtype) in flat_spec.items():
+        v = flat_got[p]
+        assert v.shape == tuple(shape) and v.dtype == np.dtype(dtype), (jax.tree_util.keystr(p), v.shape, v.dtype)
+    # same values (frames are JPEG in the dataset, raw here)
+    for p, v in jax.tree_util.tree_flatten_with_path(got)[0]:
+        name = jax.tree_util.keystr(p)
+        if name == "['rgb']":
+            continue
+        want = dict((jax.tree_util.keystr(q), w) for q, w in jax.tree_util.tree_flatten_with_path(batch)[0])[name]
+        np.testing.assert_array_equal(v, want, err_msg=name)
+    assert batch["hist_valid"].any() and batch["instr_valid"].any()   # the comparison covers both
+
+
+def test_sampling_is_deterministic_and_uniform(fake):
+    _, pool, dcfg = fake
+    a = live.sample(pool, jax.random.key(1), 16, dcfg)
+    b = live.sample(pool, jax.random.key(1), 16, dcfg)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(x, y)
+    es, ts = live.draw(jax.random.key(0), jnp.int32(2), TICKS, 4000)   # only filled streams are drawn
+    assert set(np.unique(es)) == {0, 1} and 0 <= int(ts.min()) and int(ts.max()) == TICKS - 1
+
+
+def test_aggregate_buffer_is_a_bounded_ring(fake):
+    from train import dagger
+    _, pool, dcfg = fake
+    buf = dagger.empty_like(pool, 6)
+    assert int(buf.filled) == 0
+    buf = dagger._insert(buf, pool, jnp.int32(0))
+    second = pool._replace(index=pool.index + 10)
+    buf = dagger._insert(buf, second, jnp.int32(4))           # wraps: positions 4, 5, 0, 1
+    assert int(buf.filled) == 6
+    np.testing.assert_array_equal(buf.index, [12, 13, 2, 3, 10, 11])
+    np.testing.assert_array_equal(buf.labels["arm_slot"][4], pool.labels["arm_slot"][0])
+    b = live.sample(buf, jax.random.key(0), 8, dcfg)
+    assert set(np.asarray(b["stream"]).tolist()) <= {2, 3, 10, 11, 12, 13}
+
+
+def test_sync_rebuilds_the_bookkeeping_from_the_rollout():
+    from train import dagger
+    scene = types.SimpleNamespace(home_qpos14=np.zeros(14))
+    prog = streams.compose(build.stream_key(0, 0), 0, composer(TICKS))   # family A: foreground + guard
+    sh = dagger.shadow_init(scene)
+    o = sh.os
+    E = streams.MAX_EVENTS
+    # row 2: a guard task (object 2 -> bin); row 0: a foreground task the oracle itself began on the
+    # right arm; row 1: object 3 -> bin, still pending
+    o = o._replace(task_valid=o.task_valid.at[jnp.array([0, 1, 2])].set(True),
+                   task_uid=o.task_uid.at[jnp.array([0, 1, 2])].set(jnp.array([0, 3, 2])),
+                   task_dest=o.task_dest.at[jnp.array([0, 1, 2])].set(jnp.array([streams.BOX, streams.BIN,
+                                                                                  streams.BIN])),
+                   task_status=o.task_status.at[0].set(oracle.ACTIVE), task_arm=o.task_arm.at[0].set(1))
+    sh = sh._replace(os=o, arm_start=jnp.array([7, 9], jnp.int32))
+    ps = types.SimpleNamespace(arm_open=jnp.array([True, True]), arm_uid=jnp.array([2, 5], jnp.int32),
+                               arm_dest=jnp.array([streams.BIN, streams.BOX], jnp.int32),
+                               cmd_id=jnp.array([4, 2], jnp.int32), expert=sh.os.expert,
+                               last_action=jnp.arange(14, dtype=jnp.float32))
+    done = {"valid": jnp.array([False, True]), "uid": jnp.array([-1, 3], jnp.int32),
+            "class": jnp.array([-1, 6], jnp.int32), "dest": jnp.array([-1, streams.BIN], jnp.int32)}
+    slot_uid = jnp.array([0, 1, 2, 3, -1, -1, -1, -1], jnp.int32)
+    obj_xy = jnp.arange(16, dtype=jnp.float32).reshape(8, 2)
+    os_, unl = dagger.sync(sh, ps, done, jnp.int32(20), prog, slot_uid, obj_xy, jnp.zeros((2, 3)))
+    # the left arm's work on object 2 -> bin is row 2, active on the left arm since its begin at tick 7
+    assert int(os_.arm_task[0]) == 2 and int(os_.task_status[2]) == oracle.ACTIVE and int(os_.task_arm[2]) == 0
+    assert int(os_.task_start[2]) == 7 and np.allclose(os_.task_xy[2], [4.0, 5.0])
+    # the oracle's own begin of row 0 did not happen in the world: pending again, no arm
+    assert int(os_.task_status[0]) == oracle.PENDING and int(os_.task_arm[0]) == -1
+    # the right arm's off-task work (object 5) sits in an invalid scratch row of a non-recall instruction
+    r = int(os_.arm_task[1])
+    assert r >= E and not bool(os_.task_valid[r]) and int(os_.task_uid[r]) == 5 and not bool(unl.any())
+    # the executed completion of object 3 into the bin: history, and row 1 is done
+    assert int(os_.hist_n) == 1 and int(os_.hist_uid[0]) == 3 and int(os_.hist_arm[0]) == 1
+    assert int(os_.task_status[1]) == oracle.DONE and int(os_.task_end[1]) == 20
+    # the arms are the policy's: command ids, held pose
+    np.testing.assert_array_equal(os_.arm_cmd, [4, 2])
+    np.testing.assert_array_equal(os_.last_action, np.arange(14))
+
+
+def test_cli_refuses_conflicting_sources(tmp_path):
+    from arms_jax.cli import main as arms_main
+    assert arms_main(["train", "--out", str(tmp_path / "r"), "--no-progress"]) == 1            # no --data
+    assert arms_main(["train", "--source", "live", "--data", str(tmp_path), "--out", str(tmp_path / "r"),
+                      "--no-progress"]) == 1
+    with pytest.raises(Exception, match="dagger_rounds"):
+        config.override(config.preset("tiny"), {"train.dagger_rounds": "3", "train.steps": "2"})
+
+
+# ---------------------------------------------------------------- real oracle / policy rollouts
+
+LIVE = {"sim.num_slots": "8", "sim.num_envs": "2", "sim.camera_width": "16", "sim.camera_height": "16",
+        "sim.contact_horizon": "2", "stream.ticks": "60", "stream.skill_ticks": "12", "data.live_streams": "2",
+        "data.live_reuse": "2"}
+
+
+@pytest.fixture(scope="module")
+def live_cfg():
+    return tiny_cfg(**LIVE)
+
+
+@pytest.mark.slow  # compiles the batched oracle with the camera (minutes on 2 cores)
+def test_live_labels_agree_with_the_oracle_episode(live_cfg):
+    src = live.LiveSource(live_cfg, batch_size=4)
+    pool = jax.device_get(src.pool(0))
+    env, comp = src.env, src.comp
+    prog = jax.tree.map(lambda x: x[0], build.programs_for([0], live_cfg.train.seed, comp))
+    key = jax.random.fold_in(build.stream_key(live_cfg.train.seed, 0), 1)
+    _, _, rec = jax.jit(lambda p, k: oracle.episode(env, oracle.OracleConfig(), p, k, comp.length))(prog, key)
+    rec = jax.device_get(rec)
+    for name in build.LABELS:   # vmapped vs one env: floats to rounding, the discrete labels exactly
+        want = np.asarray(getattr(rec, name)).astype(pool.labels[name].dtype)
+        if want.dtype == np.float32:
+            np.testing.assert_allclose(pool.labels[name][0], want, atol=1e-4, err_msg=name)
+        else:
+            np.testing.assert_array_equal(pool.labels[name][0], want, err_msg=name)
+    np.testing.assert_allclose(pool.action[0], rec.action, atol=1e-4)
+    assert np.abs(pool.rgb[0].astype(int) - np.asarray(rec.rgb, int)).mean() < 1.0
+    np.testing.assert_array_equal(pool.seg[0], np.asarray(rec.seg, np.int16))
+    # the batch has the Loader's layout for this config
+    spec = src.spec()
+    b = src.batches(0).next()
+    assert jax.tree.map(lambda x: (tuple(x.shape), np.dtype(x.dtype)), b) == spec
+    assert spec["labels"]["slot_obj"][0] == (4, 8) and spec["rgb"][0] == (4, 1, 16, 16, 3)
+
+
+@pytest.mark.slow  # policy + oracle rollout compile (minutes on 2 cores)
+def test_dagger_run_resumes_and_logs_rounds(live_cfg, tmp_path):
+    from arms_jax.cli import main as arms_main
+    from arms_jax.plumbing.metrics_log import read_jsonl
+    ov = [f"--{k}={v}" for k, v in {**LIVE, **DATA, "train.batch_size": "4", "train.warmup_steps": "2",
+                                     "train.checkpoint_every": "2", "train.eval_every": "100",
+                                     "train.dagger_episodes": "2", "train.dagger_buffer": "4"}.items()]
+    run = tmp_path / "run"
+    base = ["train", "--preset", "tiny", "--source", "live", "--dagger", "1", "--steps", "4", "--out", str(run),
+            "--no-progress", *ov]
+    assert arms_main(base + ["--stop-at", "3"]) == 0
+    assert arms_main(base + ["--resume"]) == 0
+    recs = list(read_jsonl(run / "metrics.jsonl"))
+    rounds = [r for r in recs if r["split"] == "dagger"]
+    assert [r["round"] for r in rounds] == [1] and rounds[0]["step"] == 2 and rounds[0]["episodes"] == 2
+    assert (run / "dagger" / "round_001.tensors").exists()
+    assert [r["step"] for r in recs if r["split"] == "train"][-1] == 4
