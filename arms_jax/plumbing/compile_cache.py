@@ -6,9 +6,9 @@ import tempfile
 from pathlib import Path
 
 
-# LLVM's expensive optimisation passes dominate XLA:CPU compiles of the world's big fused
-# programs (env + camera + oracle or policy): skipping them cut one 100-tick oracle chunk from
-# 321 s to 98 s of compile on a 2-core host, with no slower run (docs/BENCHMARKS.md).
+# Skipping LLVM's expensive optimisation passes on XLA:CPU: on an idle 2-core host a batched
+# 100-tick oracle chunk (env + camera + contact queries, batch 4) compiled in 73 s instead of
+# 77 s and ran in 9.0 s instead of 10.6 s (docs/BENCHMARKS.md, "CPU compile flag").
 CPU_COMPILE_FLAG = "--xla_llvm_disable_expensive_passes=true"
 
 
