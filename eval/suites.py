@@ -158,22 +158,53 @@ def _meta(st: _Setup, ckpt: Optional[str], instructions: Optional[str]) -> dict:
     return meta
 
 
+class RowResults(NamedTuple):
+    """What `evaluate_rows` measured: per row metrics, run statistics and failure tables."""
+    setup: _Setup
+    results: dict
+    extra: dict
+    failures: dict
+
+
+def evaluate_rows(out_dir: str | Path, *, ckpt: Optional[str] = None, episodes: Optional[int] = None,
+                  rows: Optional[Sequence[str]] = None, instructions: Optional[str] = None,
+                  batch: Optional[int] = None, ticks: Optional[int] = None,
+                  families: Sequence[str] = ("A", "B", "C", "D"), cli_cfg=None) -> RowResults:
+    """The rows' Online evaluation (logs under out_dir/logs) without the report: independent rows
+    can run apart (the demo runs the Oracle row while it trains) and `write_table2` joins them."""
+    st = _setup(ckpt, episodes, rows, instructions, batch, ticks, families, cli_cfg)
+    results, extra, failures, _ = _evaluate_rows(st, Path(out_dir), families, instructions)
+    return RowResults(st, results, extra, failures)
+
+
+def write_table2(out_dir: str | Path, parts: Sequence[RowResults], *, ckpt: Optional[str] = None,
+                 instructions: Optional[str] = None, families: Sequence[str] = ("A", "B", "C", "D"),
+                 video: bool = True) -> Path:
+    """report.md etc. of the rows in `parts` (in order); meta and videos from the first part."""
+    first = parts[0]
+    st = first.setup
+    merged = [{k: v for p in parts for k, v in getattr(p, f).items()} for f in ("results", "extra", "failures")]
+    out = Path(out_dir)
+    vids = []
+    if video:
+        from eval import video as video_lib
+        rows = tuple(merged[0])
+        vid_row = baselines.ARMS if baselines.ARMS in st.rows else st.rows[0]
+        vid_row = vid_row if vid_row in rows else rows[0]
+        vids = video_lib.family_videos(out, st.env, st.comp, st.ecfg, results_row=vid_row,
+                                       agent=_agent(st, vid_row, instructions), ticks=st.ticks, families=families)
+    return report.write_report(out, merged[0], meta=_meta(st, ckpt, instructions), extra=merged[1], videos=vids,
+                               failures=merged[2])
+
+
 def run_table2(out_dir: str | Path, *, ckpt: Optional[str] = None, episodes: Optional[int] = None,
                rows: Optional[Sequence[str]] = None, instructions: Optional[str] = None,
                batch: Optional[int] = None, ticks: Optional[int] = None, families: Sequence[str] = ("A", "B", "C", "D"),
                video: bool = True, cli_cfg=None) -> Path:
     """Evaluate every requested row of Table 2 and write the report into `out_dir`; returns report.md."""
-    st = _setup(ckpt, episodes, rows, instructions, batch, ticks, families, cli_cfg)
-    out = Path(out_dir)
-    results, extra, failures, _ = _evaluate_rows(st, out, families, instructions)
-    meta = _meta(st, ckpt, instructions)
-    vids = []
-    if video:
-        from eval import video as video_lib
-        vid_row = baselines.ARMS if baselines.ARMS in st.rows else st.rows[0]
-        vids = video_lib.family_videos(out, st.env, st.comp, st.ecfg, results_row=vid_row,
-                                       agent=_agent(st, vid_row, instructions), ticks=st.ticks, families=families)
-    return report.write_report(out, results, meta=meta, extra=extra, videos=vids, failures=failures)
+    part = evaluate_rows(out_dir, ckpt=ckpt, episodes=episodes, rows=rows, instructions=instructions, batch=batch,
+                         ticks=ticks, families=families, cli_cfg=cli_cfg)
+    return write_table2(out_dir, [part], ckpt=ckpt, instructions=instructions, families=families, video=video)
 
 
 def run_long(out_dir: str | Path, *, ckpt: Optional[str] = None, episodes: Optional[int] = None,

@@ -7,13 +7,18 @@
 
 Every stage is the same code the full-size commands run (`arms data build`,
 `arms train`, `arms eval`); only the sizes are small, so a fresh CPU machine
-finishes in minutes. The numbers a tiny model reaches in a few dozen steps are
+finishes in minutes. The Oracle row needs neither the dataset nor the trained
+model, so it runs in a background thread from the start (one stage of the
+pipeline keeps about one core busy; the Oracle row takes the other). The numbers a tiny model reaches in a few dozen steps are
 not the paper's: the demo shows the pipeline, `docs/RESULTS.md` the results.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
+import os
+import pickle
 import time
 from pathlib import Path
 
@@ -46,6 +51,18 @@ def demo_config(cfg):
     return config_lib.override(cfg, keep)
 
 
+def oracle_row(config_path: str, eval_dir: str, result_path: str) -> None:
+    """The demo's Oracle row, in its own process: evaluate it and pickle (results, extra, failures)."""
+    os.environ["ARMS_PROGRESS"] = "0"      # one set of progress bars (the main process's)
+    from arms_jax import config as config_lib
+    from arms_jax.plumbing import compile_cache
+    from arms_jax.plumbing.rundir import atomic_write_bytes
+    from eval import baselines, suites
+    compile_cache.enable()
+    part = suites.evaluate_rows(eval_dir, rows=(baselines.ORACLE,), cli_cfg=config_lib.load(config_path))
+    atomic_write_bytes(result_path, pickle.dumps((part.results, part.extra, part.failures)))
+
+
 def run(args: argparse.Namespace) -> int:
     from arms_jax import config as config_lib
     from arms_jax.plumbing import compile_cache
@@ -60,7 +77,17 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     stages = {}
 
-    print(f"[1/3] dataset: {args.streams} staged streams with the oracle -> {out / 'data'}", flush=True)
+    # the Oracle row in a second process: its rollouts need no dataset and no trained model. (Not a
+    # thread: two XLA:CPU programs running at once in one process can stall each other's workers.)
+    oracle_file = out / "eval" / "oracle_row.pkl"
+    oracle_file.unlink(missing_ok=True)
+    worker = multiprocessing.get_context("spawn").Process(
+        target=oracle_row, args=(str(out / "config.json"), str(out / "eval"), str(oracle_file)),
+        name="oracle-row", daemon=True)
+    worker.start()
+
+    print(f"[1/3] dataset: {args.streams} staged streams with the oracle -> {out / 'data'} "
+          f"(the Oracle row is evaluated meanwhile)", flush=True)
     s = time.perf_counter()
     data = build.build(out / "data", cfg, streams_n=args.streams, batch=min(args.streams, cfg.sim.num_envs))
     stages["data_s"] = time.perf_counter() - s
@@ -73,8 +100,14 @@ def run(args: argparse.Namespace) -> int:
     print(f"[3/3] eval: ARMS and the Oracle, {cfg.eval.episodes_per_family} episode(s) per family "
           f"-> {out / 'eval'}", flush=True)
     s = time.perf_counter()
-    report = suites.run_table2(out / "eval", ckpt=str(out / "run"), rows=(baselines.ARMS, baselines.ORACLE),
-                               video=args.video)
+    run_dir = str(out / "run")
+    arms_part = suites.evaluate_rows(out / "eval", ckpt=run_dir, rows=(baselines.ARMS,))
+    worker.join()
+    if worker.exitcode != 0 or not oracle_file.exists():
+        raise RuntimeError(f"the Oracle row's process failed (exit code {worker.exitcode}); its error is above")
+    with open(oracle_file, "rb") as f:
+        oracle_part = suites.RowResults(None, *pickle.load(f))
+    report = suites.write_table2(out / "eval", [arms_part, oracle_part], ckpt=run_dir, video=args.video)
     stages["eval_s"] = time.perf_counter() - s
 
     summary = {"dataset": data["dir"], "streams": data["streams"], "run": str(out / "run"),
