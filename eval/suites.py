@@ -86,11 +86,10 @@ class _Setup(NamedTuple):
     notes: list
 
 
-def _setup(ckpt, episodes, rows, instructions, batch, ticks, families, cli_cfg, skill_ticks=None) -> _Setup:
-    """Config, rows (checked), envs, composer and the checkpoint's params shared by every suite."""
+def _setup(cfg, ckpt, episodes, rows, instructions, batch, ticks, families, skill_ticks=None) -> _Setup:
+    """Rows (checked), envs, composer and the checkpoint's params of run config `cfg`, shared by every suite."""
     from sim_mjx.env import DualArmEnv
 
-    cfg = _run_config(ckpt, cli_cfg)
     ecfg = cfg.eval if episodes is None else dataclasses.replace(cfg.eval, episodes_per_family=episodes)
     rows = tuple(rows) if rows else (baselines.TABLE2_ROWS if ckpt else (baselines.ORACLE,))
     for r in rows:
@@ -172,7 +171,7 @@ def evaluate_rows(out_dir: str | Path, *, ckpt: Optional[str] = None, episodes: 
                   families: Sequence[str] = ("A", "B", "C", "D"), cli_cfg=None) -> RowResults:
     """The rows' Online evaluation (logs under out_dir/logs) without the report: independent rows
     can run apart (the demo runs the Oracle row while it trains) and `write_table2` joins them."""
-    st = _setup(ckpt, episodes, rows, instructions, batch, ticks, families, cli_cfg)
+    st = _setup(_run_config(ckpt, cli_cfg), ckpt, episodes, rows, instructions, batch, ticks, families)
     results, extra, failures, _ = _evaluate_rows(st, Path(out_dir), families, instructions)
     return RowResults(st, results, extra, failures)
 
@@ -188,9 +187,7 @@ def write_table2(out_dir: str | Path, parts: Sequence[RowResults], *, ckpt: Opti
     vids = []
     if video:
         from eval import video as video_lib
-        rows = tuple(merged[0])
         vid_row = baselines.ARMS if baselines.ARMS in st.rows else st.rows[0]
-        vid_row = vid_row if vid_row in rows else rows[0]
         vids = video_lib.family_videos(out, st.env, st.comp, st.ecfg, results_row=vid_row,
                                        agent=_agent(st, vid_row, instructions), ticks=st.ticks, families=families)
     return report.write_report(out, merged[0], meta=_meta(st, ckpt, instructions), extra=merged[1], videos=vids,
@@ -218,12 +215,12 @@ def run_long(out_dir: str | Path, *, ckpt: Optional[str] = None, episodes: Optio
     Retention = EAS on these streams; the memory's entries are recorded every tick to show they
     stay bounded. Writes long.md, long_metrics.jsonl, memory_over_time.png and logs/.
     """
-    cfg0 = _run_config(ckpt, cli_cfg)
-    T = ticks or int(round(minutes * 60.0 / cfg0.sim.ctrl_dt))
-    if T < cfg0.stream.ticks:  # spreading the skills thinner than the standard streams is the point
-        raise ConfigError(f"--minutes: a long stream must be at least stream.ticks = {cfg0.stream.ticks} ticks "
-                          f"({cfg0.stream.ticks * cfg0.sim.ctrl_dt / 60.0:.2f} min), got {T} ticks")
-    st = _setup(ckpt, episodes, rows, instructions, batch, T, families, cli_cfg, skill_ticks=max(1, T // 5))
+    cfg = _run_config(ckpt, cli_cfg)
+    T = ticks or int(round(minutes * 60.0 / cfg.sim.ctrl_dt))
+    if T < cfg.stream.ticks:  # spreading the skills thinner than the standard streams is the point
+        raise ConfigError(f"--minutes: a long stream must be at least stream.ticks = {cfg.stream.ticks} ticks "
+                          f"({cfg.stream.ticks * cfg.sim.ctrl_dt / 60.0:.2f} min), got {T} ticks")
+    st = _setup(cfg, ckpt, episodes, rows, instructions, batch, T, families, skill_ticks=max(1, T // 5))
     out = Path(out_dir)
     results, extra, failures, kept = _evaluate_rows(st, out, families, instructions,
                                                     keep_records=("memory_valid",))
