@@ -73,6 +73,21 @@ def test_resume_is_bit_exact(data, tmp_path):
     assert steps == list(range(1, 7))
 
 
+def test_time_limit_ends_a_segment_that_resumes_exactly(data, tmp_path):
+    cfg = tiny_cfg(**{"train.eval_every": "3"})
+    straight = loop.train(cfg, data, tmp_path / "straight", progress=False)
+    # A limit already spent after the first step: that step ends the segment, with a checkpoint.
+    first = loop.train(cfg, data, tmp_path / "seg", time_limit=1e-6, progress=False)
+    assert first.step == 1 and checkpoint.latest(tmp_path / "seg" / "checkpoints") == 1
+    assert first.last_val is not None                 # the segment's end is validated like a run's end
+    second = loop.train(cfg, data, tmp_path / "seg", resume=True, progress=False)
+    assert second.step == 6
+    for x, y in zip(_leaves(straight.state), _leaves(second.state)):
+        np.testing.assert_array_equal(x, y)
+    with pytest.raises(ConfigError, match="--time-limit"):
+        loop.train(cfg, data, tmp_path / "bad", time_limit=0, progress=False)
+
+
 def test_resume_refuses_a_changed_config(data, tmp_path):
     loop.train(tiny_cfg(), data, tmp_path / "r", stop_at=2, progress=False)
     with pytest.raises(ConfigError, match="train.lr"):

@@ -200,7 +200,7 @@ def validate_params(steps: step_lib.Steps, params: Any, source: Any, cfg: config
 def train(cfg: config_lib.RunConfig, data_dir: Optional[str | Path], run_dir: str | Path, *, resume: bool = False,
           stop_at: Optional[int] = None, batch_hook: Optional[Callable[[int, dict], dict]] = None,
           devices: Optional[list] = None, progress: Optional[bool] = None,
-          source: Optional[Callable[[int, int], Any]] = None) -> RunResult:
+          source: Optional[Callable[[int, int], Any]] = None, time_limit: Optional[float] = None) -> RunResult:
     """Train `cfg` on the dataset in `data_dir` (or on `source`), writing into `run_dir`.
 
     resume: continue from the latest checkpoint of run_dir (its config must match, except
@@ -208,9 +208,14 @@ def train(cfg: config_lib.RunConfig, data_dir: Optional[str | Path], run_dir: st
     interrupted run would. batch_hook(micro_step, batch) -> batch: a test hook to alter
     host batches (e.g. poison one). devices: mesh devices (default all).
     source(micro_batch, segment_len) -> a data source (see the module docstring) instead of
-    the dataset folder; data_dir is then unused (None).
+    the dataset folder; data_dir is then unused (None). time_limit: seconds of wall time from the
+    call; the first step that ends past it becomes the last one (checkpointed and validated as the
+    run's end), so a run can be trained in segments of bounded length, each resumed with `resume`.
     """
     config_lib.validate(cfg)
+    if time_limit is not None and not time_limit > 0:
+        raise ConfigError(f"--time-limit: expected seconds > 0, got {time_limit}")
+    deadline = None if time_limit is None else time.perf_counter() + float(time_limit)
     if source is None and data_dir is None:
         raise ConfigError("--data: expected a dataset folder (or a live source: --source live)")
     run_dir = Path(run_dir)
@@ -318,6 +323,8 @@ def train(cfg: config_lib.RunConfig, data_dir: Optional[str | Path], run_dir: st
                 if batch_hook is not None:
                     batch = batch_hook(batches.k - 1, batch)
                 state, metrics = steps.train(state, step_lib.put_batch(batch, mesh), norm)
+            if deadline is not None and time.perf_counter() > deadline:
+                end = u            # out of time: this step ends the segment (validated + checkpointed)
             if pending is not None:
                 absorb(*pending)
             pending = (u, metrics)
@@ -339,6 +346,8 @@ def train(cfg: config_lib.RunConfig, data_dir: Optional[str | Path], run_dir: st
                 last_ckpt = save(u)
             elif u % tcfg.checkpoint_every == 0 or u == end:
                 last_ckpt = save(u)
+            if u == end:
+                break
         if pending is not None:
             absorb(*pending)
     finally:

@@ -23,6 +23,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in RUN")
     p.add_argument("--stop-at", type=int, default=None, metavar="STEP",
                    help="stop (with a checkpoint) after STEP steps; resume later with --resume")
+    p.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                   help="stop (with a checkpoint) at the first step that ends after SECONDS of wall time; "
+                        "continue later with --resume (training in segments of bounded length)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -65,9 +68,12 @@ def run(args: argparse.Namespace) -> int:
     progress = False if args.no_progress else None
     source = make_source(cfg, args.source or "mcap", args.data, args.out, progress)
     result = loop.train(cfg, args.data, args.out, resume=args.resume, stop_at=args.stop_at,
-                        progress=progress, source=source)
+                        progress=progress, source=source, time_limit=args.time_limit)
     val = result.last_val or {}
-    line = f"arms train: step {result.step}, skipped {result.skipped} non-finite steps"
+    line = f"arms train: step {result.step}"
+    if result.step < cfg.train.steps:
+        line += f" of {cfg.train.steps} (stopped early; continue with --resume)"
+    line += f", skipped {result.skipped} non-finite steps"
     if "total" in val:
         line += f", val loss {val['total']:.4f}"
     print(line + f"; checkpoint {result.checkpoint}", file=sys.stderr)
