@@ -81,6 +81,47 @@ def test_sampling_is_deterministic_and_uniform(fake):
     assert set(np.unique(es)) == {0, 1} and 0 <= int(ts.min()) and int(ts.max()) == TICKS - 1
 
 
+def test_decision_fraction_draws_begin_ticks_that_often(fake):
+    import dataclasses
+    _, pool, dcfg = fake
+    mode = np.full(pool.labels["arm_mode"].shape, 2, np.int32)          # withhold everywhere ...
+    mode[0, 7, 0] = mode[1, 30, 1] = mode[3, 12, 0] = 1                  # ... but three begins
+    sparse = pool._replace(labels={**pool.labels, "arm_mode": jnp.asarray(mode)}, filled=jnp.int32(2))
+    dec = jnp.asarray((mode == 1).any(-1))
+    es, ts = live.draw(jax.random.key(0), sparse.filled, TICKS, 20000, dec, 0.3)
+    hit = dec[es, ts]
+    assert abs(float(hit.mean()) - 0.3) < 0.02 + 2 / TICKS              # 0.3 drawn + the uniform share
+    assert set(zip(np.asarray(es[hit]).tolist(), np.asarray(ts[hit]).tolist())) == {(0, 7), (1, 30)}  # filled only
+    assert int(es.max()) == 1
+    b = live.sample(sparse, jax.random.key(2), 64, dataclasses.replace(dcfg, decision_fraction=0.5))
+    assert 0.3 < float((np.asarray(b["labels"]["arm_mode"]) == 1).any(-1).mean()) < 0.7
+    none = pool._replace(labels={**pool.labels, "arm_mode": jnp.full_like(pool.labels["arm_mode"], 2)})
+    b = live.sample(none, jax.random.key(2), 64, dataclasses.replace(dcfg, decision_fraction=0.5))
+    assert np.isfinite(np.asarray(b["proprio"])).all()                  # no decision ticks: uniform, no NaN index
+
+
+def test_decision_repeats_keep_every_tick_and_reach_the_fraction():
+    from train.data import decision_repeats
+    is_dec = np.zeros(1000, bool)
+    is_dec[[5, 400, 401, 999]] = True
+    order = decision_repeats(is_dec, 0.25, np.random.default_rng(0))
+    assert set(order.tolist()) == set(range(1000))                        # every tick still comes once
+    assert abs(is_dec[order].mean() - 0.25) < 0.01
+    np.testing.assert_array_equal(order, decision_repeats(is_dec, 0.25, np.random.default_rng(0)))
+    assert sorted(decision_repeats(is_dec, 0.0, np.random.default_rng(0))) == list(range(1000))
+    assert sorted(decision_repeats(np.zeros(50, bool), 0.5, np.random.default_rng(0))) == list(range(50))
+
+
+def test_loader_decision_fraction(fake):
+    import dataclasses
+    path, _, dcfg = fake
+    loader = Loader(path, dataclasses.replace(dcfg, decision_fraction=0.9), batch_size=8, split=None, seed=3,
+                    epochs=1)
+    modes = np.concatenate([b["labels"]["arm_mode"] for b in loader])
+    loader.close()
+    assert abs((modes == 1).any(-1).mean() - 0.9) < 0.05                 # the fake labels begin on ~5/9 of ticks
+
+
 def test_aggregate_buffer_is_a_bounded_ring(fake):
     from train import dagger
     _, pool, dcfg = fake

@@ -36,6 +36,11 @@ class DataConfig:
     # on the device, and how many micro-batches are cut from one pool before the next is generated.
     live_streams: int = ranged(8, lo=1)
     live_reuse: int = ranged(50, lo=1)
+    # Expected fraction of training windows cut at decision ticks (an arm's `arm_mode` label is
+    # "begin"), the rest uniform over ticks. The policy decides only at its wake-up ticks, where
+    # "begin" is the answer, yet a begin labels one tick per task (about 1 % of arm-ticks), so
+    # uniform windows teach "withhold" almost only. 0 = uniform (both the Loader and --source live).
+    decision_fraction: float = ranged(0.0, lo=0.0, hi=1.0, hi_open=True)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,7 +134,7 @@ PRESETS: dict[str, TrainConfig] = {
 
 DATA_PRESETS: dict[str, DataConfig] = {
     "tiny": DataConfig(streams=8, horizon=10, shuffle_buffer=256, resident_streams=4, workers=1),
-    "small": DataConfig(streams=200),
-    "base": DataConfig(streams=1000),
-    "pi05": DataConfig(streams=1000),
+    "small": DataConfig(streams=200, decision_fraction=0.25),
+    "base": DataConfig(streams=1000, decision_fraction=0.25),
+    "pi05": DataConfig(streams=1000, decision_fraction=0.25),
 }

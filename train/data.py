@@ -8,7 +8,9 @@ self-actions up to t (for memory supervision).
 
 Order: streams are visited in a seeded random order per epoch, `resident_streams`
 at a time, their ticks interleaved at random into a shuffle buffer of
-`shuffle_buffer` samples; the same seed gives the same batches whatever the worker
+`shuffle_buffer` samples (with `decision_fraction` > 0 a stream's decision ticks,
+where an arm begins a task, come round again until they are about that fraction of
+its ticks: `decision_repeats`); the same seed gives the same batches whatever the worker
 count or kind. JPEG decoding runs in background workers (threads: OpenCV releases
 the GIL; or processes), `prefetch` batches ahead; shard files are read ahead on a
 separate thread.
@@ -38,6 +40,29 @@ KIND_IDS = {k: i for i, k in enumerate(mcap_io.INSTRUCTION_KINDS)}  # foreground
 # stream program): batch field name -> (Query field, default for slots without a query).
 QUERY_FIELDS = {"instr_q_verb": ("verb", -1), "instr_q_class": ("obj_class", -1), "instr_q_arm": ("arm", -1),
                 "instr_q_k": ("k", -1), "instr_q_from_last": ("from_last", False), "instr_q_active": ("active", False)}
+
+
+BEGIN = 1   # the "begin" id of the arm_mode label (models.heads.ARM_MODES, sim_mjx.oracle.MODES)
+
+
+def decision_ticks(arm_mode: np.ndarray) -> np.ndarray:
+    """arm_mode [..., T, 2] (the per-arm mode label) -> bool [..., T]: ticks where some arm begins a task."""
+    return (np.asarray(arm_mode) == BEGIN).any(-1)
+
+
+def decision_repeats(is_decision: np.ndarray, fraction: float, rng: np.random.Generator) -> np.ndarray:
+    """A stream's tick order for one epoch: every tick once, plus decision ticks repeated so that
+    about `fraction` of the order are decision ticks (`data.decision_fraction`); shuffled by rng.
+
+    is_decision bool [T] -> i64 [T + extra]. No decision ticks (or fraction 0): a permutation of T.
+    """
+    T = is_decision.shape[0]
+    dec = np.flatnonzero(is_decision)
+    extra = 0
+    if len(dec) and fraction > 0:
+        extra = max(0, int(np.ceil((fraction * T - len(dec)) / (1.0 - fraction))))
+    order = np.concatenate([np.arange(T), dec[np.arange(extra) % len(dec)] if extra else np.zeros(0, np.int64)])
+    return rng.permutation(order)
 
 
 # ---------------------------------------------------------------- text encoding
@@ -305,7 +330,13 @@ class Loader:
                     s = next(streams, None)
                     if s is None:
                         break
-                    ticks = self._rng.permutation(s.ticks) if self.shuffle else np.arange(s.ticks)
+                    if not self.shuffle:
+                        ticks = np.arange(s.ticks)
+                    elif self.cfg.decision_fraction > 0:
+                        ticks = decision_repeats(decision_ticks(s.labels["arm_mode"]), self.cfg.decision_fraction,
+                                                 self._rng)
+                    else:
+                        ticks = self._rng.permutation(s.ticks)
                     active.append([s, ticks, 0])
                 if not active:
                     break
@@ -313,7 +344,7 @@ class Loader:
                 s, ticks, pos = active[k]
                 item = (s, int(ticks[pos]))
                 active[k][2] += 1
-                if active[k][2] == s.ticks:
+                if active[k][2] == len(ticks):
                     active.pop(k)
                 if len(buf) < size:
                     buf.append(item)

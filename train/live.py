@@ -30,7 +30,8 @@ Normalisation is the Loader path's: the run computes quantile statistics once
 (here over every tick of pool 0) and the train step normalises actions.
 
 Order: micro-batch k cuts from pool k // data.live_reuse, at (stream, tick)
-pairs drawn uniformly with fold_in(key(train.seed), k); pool p holds streams
+pairs drawn with fold_in(key(train.seed), k) (uniformly, or `data.decision_fraction` of them
+at decision ticks, as the Loader does); pool p holds streams
 p*E .. p*E+E-1. So resuming at micro-batch k regenerates one pool and gives
 the same batches bit for bit. Validation streams come from a disjoint range
 of stream numbers (VAL_OFFSET + i).
@@ -52,7 +53,7 @@ from arms_jax.plumbing.progress import bar
 from sim_mjx import objects, oracle, streams
 from train import build, mcap_io, normalize
 from train.config import DataConfig
-from train.data import KIND_IDS, QUERY_FIELDS, text_encoder
+from train.data import BEGIN, KIND_IDS, QUERY_FIELDS, text_encoder
 
 VAL_OFFSET = 1 << 24         # validation stream numbers start here (disjoint from training streams)
 # Every verb and class the oracle can produce, sorted as the Loader sorts a dataset's names.
@@ -195,16 +196,31 @@ def cut_batch(pool: StreamPool, es: jax.Array, ts: jax.Array, cfg: DataConfig, v
     return jax.vmap(lambda e, t: cut(pool, e, t, cfg, vocab))(es, ts)
 
 
-def draw(key: jax.Array, filled: jax.Array, ticks: int, n: int) -> tuple[jax.Array, jax.Array]:
-    """n (stream, tick) pairs uniform over the filled streams' ticks (every stream has `ticks`)."""
+def draw(key: jax.Array, filled: jax.Array, ticks: int, n: int, decision: Optional[jax.Array] = None,
+         fraction: float = 0.0) -> tuple[jax.Array, jax.Array]:
+    """n (stream, tick) pairs uniform over the filled streams' ticks (every stream has `ticks`).
+
+    decision bool [E, T] (`train.data.decision_ticks` of the pool's arm_mode) with fraction f > 0:
+    each pair is, with probability f, drawn uniformly among the filled streams' decision ticks
+    instead (`data.decision_fraction`; uniform when the pool has none).
+    """
     ke, kt = jax.random.split(key)
-    return (jax.random.randint(ke, (n,), 0, jnp.maximum(filled, 1)),
-            jax.random.randint(kt, (n,), 0, ticks))
+    es, ts = (jax.random.randint(ke, (n,), 0, jnp.maximum(filled, 1)),
+              jax.random.randint(kt, (n,), 0, ticks))
+    if decision is None or fraction <= 0:
+        return es, ts
+    kc, kd = jax.random.split(jax.random.fold_in(key, 1))
+    ok = decision & (jnp.arange(decision.shape[0]) < filled)[:, None]
+    flat = jax.random.choice(kd, ok.size, (n,), p=ok.reshape(-1) / jnp.maximum(ok.sum(), 1))
+    take = jax.random.bernoulli(kc, fraction, (n,)) & ok.any()
+    return jnp.where(take, flat // ticks, es), jnp.where(take, flat % ticks, ts)
 
 
 def sample(pool: StreamPool, key: jax.Array, n: int, cfg: DataConfig, vocab=VOCAB) -> dict:
-    """A batch of n windows drawn uniformly (`draw`) from the pool (traceable)."""
-    es, ts = draw(key, pool.filled, pool.proprio.shape[1], n)
+    """A batch of n windows drawn by `draw` from the pool (traceable): uniform, or with
+    `cfg.decision_fraction` of them at decision ticks."""
+    decision = (pool.labels["arm_mode"] == BEGIN).any(-1) if cfg.decision_fraction > 0 else None
+    es, ts = draw(key, pool.filled, pool.proprio.shape[1], n, decision, cfg.decision_fraction)
     return cut_batch(pool, es, ts, cfg, vocab)
 
 
