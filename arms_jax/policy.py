@@ -400,12 +400,37 @@ class Policy:
         return action, ps, self._info(ps, p, p["wake"], executed)
 
     def batch_step(self, params: dict, ps: PolicyState, obs: PolicyObs) -> tuple[jax.Array, PolicyState, dict]:
-        """`step` for a batch (leading axis B on ps and obs), skipping the backbone when no env wakes."""
+        """`step` for a batch (leading axis B on ps and obs), the backbone on the woken envs only.
+
+        No env woken: no backbone at all. Otherwise, with C = policy.decide_chunk < B, the woken
+        envs are gathered C at a time (woken first, in env order) and decided chunk by chunk in a
+        `lax.while_loop` of ceil(woken / C) trips, then scattered back; with C = 0 or C >= B the
+        backbone runs on the whole batch and only the woken envs keep its result.
+        """
         ps, p = jax.vmap(self.perceive, in_axes=(None, 0, 0))(params, ps, obs)
+        wake = p["wake"]
+        B, C = wake.shape[0], self.policy_cfg.decide_chunk
+        decide = jax.vmap(self.decide, in_axes=(None, 0, 0, 0))
 
         def run(s):
-            return _tree_where(p["wake"], jax.vmap(self.decide, in_axes=(None, 0, 0, 0))(params, s, obs, p), s)
-        ps = jax.lax.cond(p["wake"].any(), run, lambda s: s, ps)
+            return _tree_where(wake, decide(params, s, obs, p), s)
+
+        def run_chunks(s):
+            n = wake.sum()
+            trips = -(-B // C)
+            order = jnp.argsort(~wake, stable=True)                    # woken envs first, in env order
+            order = jnp.concatenate([order, order[:trips * C - B]])     # pad to whole chunks (never written)
+
+            def body(carry):
+                i, s = carry
+                idx = jax.lax.dynamic_slice_in_dim(order, i * C, C)
+                ok = i * C + jnp.arange(C) < n
+                take = lambda x: x[idx]  # noqa: E731
+                sub = _tree_where(ok, decide(params, jax.tree.map(take, s), jax.tree.map(take, obs),
+                                             jax.tree.map(take, p)), jax.tree.map(take, s))
+                return i + 1, jax.tree.map(lambda full, d: full.at[idx].set(d), s, sub)
+            return jax.lax.while_loop(lambda c: c[0] * C < n, body, (jnp.int32(0), s))[1]
+        ps = jax.lax.cond(wake.any(), run_chunks if 0 < C < B else run, lambda s: s, ps)
         action, ps, executed = jax.vmap(self.act)(ps, obs, p)
         return action, ps, jax.vmap(self._info)(ps, p, p["wake"], executed)
 

@@ -45,6 +45,11 @@ class PolicyConfig:
     backbone_stride: int = ranged(0, lo=0)
     gate_threshold: float = ranged(0.5, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
     instr_len: int = ranged(64, lo=8)
+    # Batched rollouts (Policy.batch_step): the backbone runs on the woken envs only, gathered
+    # `decide_chunk` at a time (as many chunks as envs woke); 0 or >= the batch: on the whole batch.
+    # At batch 600 with ~3 % of envs waking per tick some env wakes on almost every tick, so the
+    # whole-batch branch would run the backbone ~30x more than needed. The decisions are the same.
+    decide_chunk: int = ranged(32, lo=0)
 
     def validate(self) -> None:
         if self.memory_sentence_items > self.memory_capacity:
