@@ -49,6 +49,14 @@ class ModelConfig:
     # Compute.
     dtype: str = one_of("float32", ("float32", "bfloat16", "float64"))  # float64: checks under jax.enable_x64
     remat: bool = False
+    # What a rematerialised layer keeps (models.layers.remat_policy); used only with remat.
+    remat_policy: str = one_of("nothing", ("nothing", "dots", "dots_no_batch"))
+    # Backbone and vision-tower attention (models.layers.attention): "xla" = einsums, boolean mask,
+    # float32 softmax over the full square (the reference); "cudnn" = jax.nn.dot_product_attention's
+    # fused cuDNN flash kernel (CUDA GPU, bfloat16; an error elsewhere); "auto" = cudnn where it can
+    # run and compiles for the shapes at hand, else xla (so always xla on CPU and in float32).
+    # The context-module heads always use the einsum path.
+    attention_impl: str = one_of("auto", ("auto", "xla", "cudnn"))
 
     def validate(self) -> None:
         """Cross-field rules (the per-field ranges are checked by check_section)."""
@@ -71,6 +79,17 @@ class ModelConfig:
         if self.head_width % self.head_heads:
             raise ConfigError(f"model.head_width: expected a multiple of model.head_heads={self.head_heads}, "
                               f"got {self.head_width}")
+        if self.attention_impl == "cudnn":
+            # Device-independent rules of the cuDNN kernel; the GPU itself is checked when tracing.
+            if self.dtype != "bfloat16":
+                raise ConfigError(f"model.attention_impl: 'cudnn' needs model.dtype='bfloat16' (the fused "
+                                  f"kernel takes bf16/fp16 inputs), got model.dtype={self.dtype!r}; "
+                                  f"use 'auto' or 'xla'")
+            for name, h in (("model.head_dim", self.head_dim), ("model.vit_width / model.vit_heads",
+                                                                  self.vit_width // self.vit_heads)):
+                if h % 8 or h > 256:
+                    raise ConfigError(f"model.attention_impl: 'cudnn' needs head sizes that are multiples of 8 "
+                                      f"and <= 256, got {name} = {h}; use 'auto' or 'xla'")
 
     @property
     def num_patches(self) -> int:

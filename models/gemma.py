@@ -11,7 +11,9 @@ Params (per stream name in STREAMS):
     {"layers": stacked [depth, ...] {attn_norm, attn (layers.mqa_*), mlp_norm, mlp (layers.geglu)},
      "final_norm"}
 The expert stream's norms are adaRMS (conditioned on the flow time), the
-vision-language stream's are plain RMSNorm.
+vision-language stream's are plain RMSNorm. The joint attention runs on
+`cfg.attention_impl` (layers.attention: einsum reference or cuDNN's fused
+kernel, same masks; results equal up to rounding).
 
 Attention masks are built from one boolean `ar_mask` vector: a token with
 ar_mask=True starts a new block that earlier tokens cannot see
@@ -144,7 +146,7 @@ def apply(params: L.Params, cfg: ModelConfig, xs: Sequence[Optional[jax.Array]],
         if cache is not None:
             k = jnp.concatenate([cache[0].astype(k.dtype), k], axis=0)
             v = jnp.concatenate([cache[1].astype(v.dtype), v], axis=0)
-        enc = L.attend(q, k, v, mask)
+        enc = L.attention(q, k, v, mask, impl=cfg.attention_impl)
         out, start = [], 0
         for n, x, g, t in zip(names, h, gates, lengths):
             x = _residual(x, L.mqa_output(lp[n]["attn"], enc[start:start + t]), g)
@@ -154,7 +156,7 @@ def apply(params: L.Params, cfg: ModelConfig, xs: Sequence[Optional[jax.Array]],
         return tuple(out), ((k, v) if return_kv else None)
 
     h0 = tuple(xs[i] for i in active)
-    h, kv = L.scan_layers(layer, stacked, h0, kv_cache, remat=cfg.remat)
+    h, kv = L.scan_layers(layer, stacked, h0, kv_cache, remat=cfg.remat, policy=cfg.remat_policy)
     outs: list[Optional[jax.Array]] = [None] * len(STREAMS)
     for i, n, x in zip(active, names, h):
         outs[i] = _norm(params[n]["final_norm"], x, adarms_cond)[0]

@@ -56,10 +56,10 @@ def encode_image(params: L.Params, cfg: ModelConfig, image: jax.Array) -> jax.Ar
     x = x @ w.astype(dt) + params["patch"]["b"].astype(dt) + params["pos"].astype(dt)
 
     def block(h, lp, _):
-        h = h + L.mha(lp["attn"], L.layernorm(lp["ln1"], h))
+        h = h + L.mha(lp["attn"], L.layernorm(lp["ln1"], h), impl=cfg.attention_impl)
         h = h + L.mlp(lp["mlp"], L.layernorm(lp["ln2"], h))
         return h, None
-    x, _ = L.scan_layers(block, params["layers"], x, remat=cfg.remat)
+    x, _ = L.scan_layers(block, params["layers"], x, remat=cfg.remat, policy=cfg.remat_policy)
     return L.dense(params["head"], L.layernorm(params["final_norm"], x))
 
 

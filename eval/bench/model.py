@@ -10,6 +10,13 @@ optimizer excluded) / step time / the device's peak dense bf16 FLOP/s.
 Latency = one decision (images + text prefix, KV cache filled once, N Euler
 steps over the chunk) at batch 1 with bf16 weights, timed with
 `block_until_ready` after warm-up; median of --repeats runs.
+
+`--attention xla,cudnn` runs every row once per attention implementation
+(model.attention_impl), side by side in one table; `speedup` is the first
+listed implementation's time over the row's, `attention_used` what the
+traced step really ran ("auto" may pick either, per call).
+
+    python -m eval.bench model --attention xla,cudnn --mode train   # on a GPU: the fused-kernel ratio
 """
 from __future__ import annotations
 
@@ -36,6 +43,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--repeats", type=int, default=20, help="timed runs (the median is reported)")
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--remat", action="store_true", help="recompute layer activations in the backward pass")
+    p.add_argument("--remat-policy", default="nothing", help="what remat keeps (model.remat_policy): "
+                   "nothing, dots, dots_no_batch")
+    p.add_argument("--attention", default="auto", help="comma-separated model.attention_impl values, one "
+                   "row each: auto, xla (einsum reference), cudnn (fused kernel, GPU + bf16)")
     p.add_argument("--peak-tflops", type=float, default=None,
                    help="device peak for MFU (default: looked up from the device kind; none on CPU)")
     p.add_argument("--out", default="bench_results", help="directory for model.md / model.jsonl")
@@ -122,6 +133,55 @@ def _inputs(cfg, batch, text_len, seed=0):
                 actions=jnp.asarray(rng.normal(size=(batch, cfg.action_horizon, cfg.action_dim)), jnp.float32))
 
 
+def _used() -> str:
+    """The attention implementations traced since the last call ("cudnn", "xla" or "cudnn+xla")."""
+    from models import layers as L
+    return "+".join(sorted(L.attention_choices(reset=True))) or "-"
+
+
+def _remat_text(cfg) -> str:
+    return cfg.remat_policy if cfg.remat else "off"
+
+
+def attention_list(text: str) -> list[str]:
+    """--attention "xla,cudnn" -> ["xla", "cudnn"] (ConfigError on an unknown name)."""
+    from arms_jax.plumbing.errors import ConfigError, did_you_mean
+    from models import layers as L
+    names = [a.strip() for a in text.split(",") if a.strip()]
+    for a in names:
+        if a not in L.ATTENTION_IMPLS:
+            raise ConfigError(f"--attention: expected a comma list of {', '.join(L.ATTENTION_IMPLS)}, got {a!r}"
+                              + did_you_mean(a, L.ATTENTION_IMPLS))
+    if not names:
+        raise ConfigError("--attention: expected at least one of " + ", ".join(L.ATTENTION_IMPLS))
+    return names
+
+
+def check_remat_policy(name: str) -> None:
+    """ConfigError naming --remat-policy unless `name` is a model.remat_policy value."""
+    from arms_jax.plumbing.errors import ConfigError, did_you_mean
+    from models import layers as L
+    if name not in L.REMAT_POLICIES:
+        raise ConfigError(f"--remat-policy: expected one of {', '.join(L.REMAT_POLICIES)}, got {name!r}"
+                          + did_you_mean(name, L.REMAT_POLICIES))
+
+
+def check_attention_here(cfg, flag: str = "--attention") -> None:
+    """Fail before any timing if cfg.attention_impl='cudnn' cannot run on this machine (both towers)."""
+    from models import layers as L
+    for h in (cfg.head_dim, cfg.vit_width // cfg.vit_heads):
+        L.resolve_attention(cfg.attention_impl, cfg.compute_dtype, h, field=f"{flag} ({cfg.name})")
+
+
+def add_speedups(rows: list[dict], key: str, group: tuple[str, ...]) -> None:
+    """speedup = time of the group's first row (first --attention value) / this row's time."""
+    first: dict = {}
+    for r in rows:
+        g = tuple(r[c] for c in group)
+        first.setdefault(g, r[key])
+        r["speedup"] = first[g] / r[key]
+
+
 def bench_train(cfg, batch, text_len, repeats, warmup, peak):
     import jax
     import jax.numpy as jnp
@@ -147,6 +207,7 @@ def bench_train(cfg, batch, text_len, repeats, warmup, peak):
     params = jax.jit(M.init, static_argnums=1)(jax.random.key(0), cfg)
     b = _inputs(cfg, batch, text_len)
     state = {"p": params, "i": 0}
+    _used()  # count only this step's attention calls
 
     def run():
         state["p"], loss = step(state["p"], jax.random.key(state["i"]), b)
@@ -156,7 +217,8 @@ def bench_train(cfg, batch, text_len, repeats, warmup, peak):
     med = statistics.median(times)
     tokens = batch * (prefix_len(cfg, text_len) + cfg.action_horizon)
     flops = batch * train_flops_per_sample(cfg, text_len)
-    row = {"bench": "train_step", "preset": cfg.name, "dtype": cfg.dtype, "remat": cfg.remat, "batch": batch,
+    row = {"bench": "train_step", "preset": cfg.name, "dtype": cfg.dtype, "attention": cfg.attention_impl,
+           "attention_used": _used(), "remat": _remat_text(cfg), "batch": batch,
            "tokens_per_step": tokens, "step_ms": med * 1e3, "tokens_per_s": tokens / med,
            "tflops_per_step": flops / 1e12, "achieved_tflops": flops / med / 1e12,
            "mfu": (flops / med / peak) if peak else "n/a"}
@@ -176,6 +238,7 @@ def bench_latency(cfg, text_len, steps, repeats, warmup, peak):
         jax.random.key(0))
     b = jax.tree.map(lambda a: a[0], _inputs(cfg, 1, text_len))
     decide = jax.jit(lambda p, k, im, cm, tk, tm: M.decide(p, cfg, k, im, cm, tk, tm, steps)["actions"])
+    _used()  # count only this decision's attention calls
 
     def run():
         jax.block_until_ready(decide(params, jax.random.key(1), b["images"], b["cam_mask"], b["tokens"],
@@ -183,7 +246,8 @@ def bench_latency(cfg, text_len, steps, repeats, warmup, peak):
     times = time_call(run, warmup=warmup, repeats=repeats)
     flops = decision_flops(cfg, text_len, steps)
     med = statistics.median(times)
-    return {"bench": "decision_latency", "preset": cfg.name, "dtype": cfg.dtype, "cameras": cfg.num_cameras,
+    return {"bench": "decision_latency", "preset": cfg.name, "dtype": cfg.dtype, "attention": cfg.attention_impl,
+            "attention_used": _used(), "cameras": cfg.num_cameras,
             "text_tokens": text_len, "horizon": cfg.action_horizon, "flow_steps": steps, "repeats": repeats,
             "median_ms": med * 1e3, "p10_ms": float(np.percentile(times, 10)) * 1e3,
             "p90_ms": float(np.percentile(times, 90)) * 1e3, "tflops_per_decision": flops / 1e12,
@@ -203,15 +267,31 @@ def run(args: argparse.Namespace) -> int:
         return PRESETS[name]
     if args.repeats < 1:
         raise ConfigError(f"--repeats: expected >= 1, got {args.repeats}")
+    from arms_jax.plumbing.sections import check_section
+    attns = attention_list(args.attention)
+    check_remat_policy(args.remat_policy)
+
+    def configs(names):
+        out = []
+        for name in names:
+            for a in attns:
+                cfg = dataclasses.replace(preset(name), remat=args.remat, remat_policy=args.remat_policy,
+                                          attention_impl=a)
+                check_section(cfg, "model")
+                check_attention_here(cfg)
+                out.append(cfg)
+        return out
+    # Every config is checked before the first (long) compile, so a bad flag fails at once.
+    train_cfgs = configs([s for s in args.presets.split(",") if s]) if args.mode in ("train", "all") else []
+    lat_cfgs = configs([args.latency_preset]) if args.mode in ("latency", "all") else []
     peak = peak_flops(args.peak_tflops)
     rows = []
-    if args.mode in ("train", "all"):
-        for name in [s for s in args.presets.split(",") if s]:
-            cfg = dataclasses.replace(preset(name), remat=args.remat)
-            rows.append(bench_train(cfg, args.batch, args.train_text_len, args.repeats, args.warmup, peak))
-    if args.mode in ("latency", "all"):
-        rows.append(bench_latency(preset(args.latency_preset), args.latency_text_len, args.flow_steps,
-                                  args.repeats, args.warmup, peak))
+    for cfg in train_cfgs:
+        rows.append(bench_train(cfg, args.batch, args.train_text_len, args.repeats, args.warmup, peak))
+    for cfg in lat_cfgs:
+        rows.append(bench_latency(cfg, args.latency_text_len, args.flow_steps, args.repeats, args.warmup, peak))
+    add_speedups([r for r in rows if r["bench"] == "train_step"], "step_ms", ("preset",))
+    add_speedups([r for r in rows if r["bench"] == "decision_latency"], "median_ms", ("preset",))
     header = (f"Peak used for MFU: {peak / 1e12:.0f} TFLOP/s\n" if peak else "MFU: n/a (no peak known for this device)\n")
     # Train and latency rows have different columns: write them as two tables.
     for kind in ("train_step", "decision_latency"):

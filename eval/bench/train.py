@@ -12,6 +12,11 @@ out). XLA's cost analysis is not used for MFU because it counts the body of
 the scanned layer stack once, not once per layer; it is reported beside as
 `xla_TFLOP_per_step`. MFU = model FLOPs/s / peak, with the peak bf16 dense
 FLOP/s of the card (`--peak-tflops` to override; none on CPU).
+
+`--attention xla,cudnn` times each preset once per attention implementation
+(model.attention_impl) in one table; `speedup` is the first listed
+implementation's step time over the row's, `attention_used` what the traced
+step really ran.
 """
 from __future__ import annotations
 
@@ -32,6 +37,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--repeats", type=int, default=3, help="timed repeats (the best is reported)")
     p.add_argument("--fsdp", type=int, default=1, help="size of the mesh's fsdp axis")
     p.add_argument("--remat", action="store_true", help="rematerialise layers (model.remat) to save memory")
+    p.add_argument("--remat-policy", default="nothing", help="what remat keeps (model.remat_policy): "
+                   "nothing, dots, dots_no_batch")
+    p.add_argument("--attention", default="auto", help="comma-separated model.attention_impl values, one "
+                   "row each: auto, xla (einsum reference), cudnn (fused kernel, GPU + bf16)")
     p.add_argument("--peak-tflops", type=float, default=None, help="peak FLOP/s of the device (TFLOP/s)")
     p.add_argument("--out", default="bench_out", help="where train.md / train.jsonl go")
 
@@ -98,13 +107,14 @@ def _prefix_tokens(tables, params, batch: dict) -> int:
     return int(c.mask.shape[-1])
 
 
-def bench_preset(name: str, args, batch_size=None) -> dict:
+def bench_preset(name: str, args, batch_size=None, attention: str = "auto") -> dict:
     import jax
     import numpy as np
 
     from arms_jax import config
     from arms_jax.plumbing import mesh as mesh_lib
-    from eval.bench.model import flow_train_flops
+    from eval.bench.model import check_attention_here, flow_train_flops
+    from models import layers as L
     from models.counts import count_params
     from train import batch as B
     from train import normalize
@@ -113,7 +123,9 @@ def bench_preset(name: str, args, batch_size=None) -> dict:
     cfg = config.preset(name)
     bs = batch_size or args.batch_size or cfg.train.batch_size
     cfg = config.override(cfg, {"train.batch_size": bs, "train.grad_accum": 1, "train.fsdp": args.fsdp,
-                                "model.remat": bool(args.remat)})
+                                "model.remat": bool(args.remat), "model.remat_policy": args.remat_policy,
+                                "model.attention_impl": attention})
+    check_attention_here(cfg.model)
     batch, vocab = synthetic_batch(cfg, bs)
     tables = B.make_tables(vocab, cfg.policy, cfg.model, NUM_SLOTS)
     mesh = mesh_lib.make_mesh(args.fsdp)
@@ -126,9 +138,11 @@ def bench_preset(name: str, args, batch_size=None) -> dict:
     state = jax.jit(fresh, out_shardings=step_lib.state_shardings(shape, mesh))()
     norm, dev_batch = step_lib.put_norm(stats, mesh), step_lib.put_batch(batch, mesh)
 
+    L.attention_choices(reset=True)  # count only this step's attention calls
     t0 = time.perf_counter()
     compiled = steps.train.lower(state, dev_batch, norm).compile()
     compile_s = time.perf_counter() - t0
+    used = "+".join(sorted(L.attention_choices(reset=True))) or "-"
     xla_flops = _flops(compiled)
     prefix_tokens = _prefix_tokens(tables, state.params, batch)
     flops = bs * flow_train_flops(cfg.model, prefix_tokens)
@@ -147,7 +161,9 @@ def bench_preset(name: str, args, batch_size=None) -> dict:
     peak_total = peak * 1e12 * jax.device_count() if peak and dev.platform != "cpu" else None
     achieved = flops / best
     return {"preset": name, "params_M": count_params(cfg.model)["total"] / 1e6, "batch": bs,
-            "dtype": cfg.model.dtype, "devices": f"{jax.device_count()}x {kind}", "compile_s": compile_s,
+            "dtype": cfg.model.dtype, "attention": attention, "attention_used": used,
+            "remat": cfg.model.remat_policy if cfg.model.remat else "off",
+            "devices": f"{jax.device_count()}x {kind}", "compile_s": compile_s,
             "steps_per_s": 1.0 / best, "samples_per_s": bs / best, "step_ms": best * 1e3,
             "prefix_tokens": prefix_tokens, "TFLOP_per_step": flops / 1e12, "TFLOP_per_s": achieved / 1e12,
             "xla_TFLOP_per_step": xla_flops / 1e12,
@@ -156,15 +172,28 @@ def bench_preset(name: str, args, batch_size=None) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
+    from arms_jax import config
     from arms_jax.plumbing import compile_cache
 
     from eval.bench.common import write_results
+    from eval.bench.model import add_speedups, attention_list, check_attention_here, check_remat_policy
+    attns = attention_list(args.attention)
+    check_remat_policy(args.remat_policy)
+    items = [p.strip() for p in args.presets.split(",") if p.strip()]
+    # Every (preset, attention) is checked before the first (long) compile, so a bad flag fails at once.
+    for item in items:
+        for a in attns:
+            check_attention_here(config.override(config.preset(item.partition(":")[0]),
+                                                 {"model.attention_impl": a}).model)
     compile_cache.enable()
     rows = []
-    for item in (p.strip() for p in args.presets.split(",") if p.strip()):
+    for item in items:
         name, _, bs = item.partition(":")
-        rows.append(bench_preset(name, args, int(bs) if bs else None))
-        print(rows[-1], flush=True)
+        for a in attns:
+            rows.append(bench_preset(name, args, int(bs) if bs else None, a))
+            print(rows[-1], flush=True)
+    add_speedups(rows, "step_ms", ("preset", "batch"))
     write_results(args.out, "train", rows,
-                  header=f"python -m eval.bench train --presets {args.presets} --steps {args.steps}\n")
+                  header=f"python -m eval.bench train --presets {args.presets} --steps {args.steps} "
+                         f"--attention {args.attention}\n")
     return 0
