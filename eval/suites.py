@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import re
 import time
+import warnings
 from pathlib import Path
 from typing import NamedTuple, Optional, Sequence
 
@@ -74,6 +75,7 @@ def _run_config(ckpt: Optional[str], cli_cfg=None):
 
 
 class _Setup(NamedTuple):
+    ckpt: Optional[str]
     cfg: object
     ecfg: object
     rows: tuple
@@ -82,12 +84,15 @@ class _Setup(NamedTuple):
     comp: object
     ticks: int
     batch: int
-    params: object
+    params: dict                # {"params": the checkpoint's policy params} once read (`_params`)
     notes: list
 
 
-def _setup(cfg, ckpt, episodes, rows, instructions, batch, ticks, families, skill_ticks=None) -> _Setup:
-    """Rows (checked), envs, composer and the checkpoint's params of run config `cfg`, shared by every suite."""
+def _setup(cfg, ckpt, episodes, rows, instructions, batch, ticks, families, skill_ticks=None,
+           load_params: bool = True) -> _Setup:
+    """Rows (checked), envs, composer and the checkpoint's params of run config `cfg`, shared by every suite.
+
+    load_params False: the checkpoint is not read (every learned row is read back from its logs)."""
     from sim_mjx.env import DualArmEnv
 
     ecfg = cfg.eval if episodes is None else dataclasses.replace(cfg.eval, episodes_per_family=episodes)
@@ -108,42 +113,87 @@ def _setup(cfg, ckpt, episodes, rows, instructions, batch, ticks, families, skil
     comp = online.composer_for(env, T, ecfg.split, instructions, skill_ticks or cfg.stream.skill_ticks)
     B = batch or min(sim.num_envs, ecfg.episodes_per_family * len(families))
     params, notes = None, []
-    if learned:
+    if learned and load_params:
         from arms_jax.policy import Policy
         probe_policy = Policy(cfg.policy, cfg.model, env.scene.num_slots, env.scene)
         params, notes = load_policy_params(ckpt, probe_policy)
-    return _Setup(cfg, ecfg, rows, env, oracle_env, comp, T, B, params, notes)
+    return _Setup(ckpt, cfg, ecfg, rows, env, oracle_env, comp, T, B, {"params": params} if params else {}, notes)
+
+
+def _params(st: _Setup):
+    """The checkpoint's policy params, read on first use (a resumed suite may need none)."""
+    if "params" not in st.params:
+        from arms_jax.policy import Policy
+        policy = Policy(st.cfg.policy, st.cfg.model, st.env.scene.num_slots, st.env.scene)
+        st.params["params"], notes = load_policy_params(st.ckpt, policy)
+        st.notes.extend(notes)
+    return st.params["params"]
 
 
 def _agent(st: _Setup, row: str, instructions: Optional[str]):
     cfg = st.cfg
-    return baselines.make_agent(row, _policy_cls(row), cfg.policy, cfg.model, st.params, st.env.scene,
+    params = None if row == baselines.ORACLE else _params(st)
+    return baselines.make_agent(row, _policy_cls(row), cfg.policy, cfg.model, params, st.env.scene,
                                 st.ecfg.split, instructions)
 
 
-def _evaluate_rows(st: _Setup, out: Path, families: Sequence[str], instructions: Optional[str],
-                   keep_records: Sequence[str] = ()) -> tuple[dict, dict, dict, dict]:
-    """Every row of `st`: Online rollouts -> logs/<row>.jsonl, metrics, failure table.
+def reusable_logs(out: Path, row: str, families: Sequence[str], episodes: int, ticks: int
+                  ) -> Optional[tuple[list, dict]]:
+    """(logs, run statistics) of `row` already in out/logs when they are exactly the planned
+    episodes (families x indices 0..episodes-1, `ticks` long), else None (the row must run)."""
+    import json
 
-    Returns (results, extra run statistics, failures, {row: {record: [E, T] array}} for the
-    per-tick readouts named in `keep_records` that the row's agent records).
+    from eval.rollout_log import read_jsonl
+    path = out / "logs" / f"{slug(row)}.jsonl"
+    if not path.exists():
+        return None
+    logs = read_jsonl(path)
+    want = {(f, i) for f in families for i in range(episodes)}
+    got = {(log.family, log.spec.episode) for log in logs}
+    if got != want or len(logs) != len(want) or any(log.arm_distance.shape[0] != ticks for log in logs):
+        warnings.warn(f"{path}: holds other episodes than planned ({len(logs)} logs; want families "
+                      f"{''.join(families)} x {episodes} of {ticks} ticks); the row runs again", RuntimeWarning)
+        return None
+    stats_path = path.with_suffix(".stats.json")
+    stats = json.loads(stats_path.read_text()) if stats_path.exists() else {"episodes": len(logs)}
+    return logs, stats
+
+
+def _evaluate_rows(st: _Setup, out: Path, families: Sequence[str], instructions: Optional[str],
+                   keep_records: Sequence[str] = (), resume: bool = False) -> tuple[dict, dict, dict, dict]:
+    """Every row of `st`: Online rollouts -> logs/<row>.jsonl (+ .stats.json), metrics, failure table.
+
+    resume: a row whose logs already hold exactly the planned episodes is read back, not rerun
+    (`reusable_logs`), so an interrupted suite continues where it stopped. Returns (results, extra
+    run statistics, failures, {row: {record: [E, T] array}} for the per-tick readouts named in
+    `keep_records` that the row's agent records; rows read back keep none).
     """
+    import jax
+
+    from arms_jax.plumbing.rundir import atomic_write_json
     (out / "logs").mkdir(parents=True, exist_ok=True)
     results, extra, failures, kept = {}, {}, {}, {}
     for r in st.rows:
-        agent = _agent(st, r, instructions)
-        t0 = time.perf_counter()
-        row_env = st.oracle_env if r == baselines.ORACLE else st.env
-        want = [k for k in keep_records if k in agent.record]
-        logs, stats = online.evaluate(row_env, agent, st.comp, st.ecfg, ticks=st.ticks, batch=st.batch,
-                                      families=families, keep_runs=bool(want))
-        write_jsonl(out / "logs" / f"{slug(r)}.jsonl", logs)
+        old = reusable_logs(out, r, families, st.ecfg.episodes_per_family, st.ticks) if resume else None
+        if old is not None:
+            logs, extra[r] = old
+            extra[r] = {**extra[r], "read_back": True}
+        else:
+            agent = _agent(st, r, instructions)
+            t0 = time.perf_counter()
+            row_env = st.oracle_env if r == baselines.ORACLE else st.env
+            want = [k for k in keep_records if k in agent.record]
+            logs, stats = online.evaluate(row_env, agent, st.comp, st.ecfg, ticks=st.ticks, batch=st.batch,
+                                          families=families, keep_runs=bool(want))
+            write_jsonl(out / "logs" / f"{slug(r)}.jsonl", logs)
+            extra[r] = {"episodes": stats["episodes"], "episodes_per_s": stats["episodes_per_s"],
+                        "wall_s": time.perf_counter() - t0, "nan_resets": stats["nan_resets"],
+                        "device": str(jax.devices()[0])}
+            atomic_write_json(out / "logs" / f"{slug(r)}.stats.json", extra[r])
+            if want:
+                kept[r] = {k: stats["records"][k] for k in want}
         results[r] = summarize(logs, st.ecfg)
         failures[r] = failure_table(logs, st.ecfg)
-        extra[r] = {"episodes": stats["episodes"], "episodes_per_s": stats["episodes_per_s"],
-                    "wall_s": time.perf_counter() - t0, "nan_resets": stats["nan_resets"]}
-        if want:
-            kept[r] = {k: stats["records"][k] for k in want}
     return results, extra, failures, kept
 
 
@@ -168,11 +218,13 @@ class RowResults(NamedTuple):
 def evaluate_rows(out_dir: str | Path, *, ckpt: Optional[str] = None, episodes: Optional[int] = None,
                   rows: Optional[Sequence[str]] = None, instructions: Optional[str] = None,
                   batch: Optional[int] = None, ticks: Optional[int] = None,
-                  families: Sequence[str] = ("A", "B", "C", "D"), cli_cfg=None) -> RowResults:
+                  families: Sequence[str] = ("A", "B", "C", "D"), cli_cfg=None, resume: bool = False) -> RowResults:
     """The rows' Online evaluation (logs under out_dir/logs) without the report: independent rows
-    can run apart (the demo runs the Oracle row while it trains) and `write_table2` joins them."""
-    st = _setup(_run_config(ckpt, cli_cfg), ckpt, episodes, rows, instructions, batch, ticks, families)
-    results, extra, failures, _ = _evaluate_rows(st, Path(out_dir), families, instructions)
+    can run apart (the demo runs the Oracle row while it trains) and `write_table2` joins them.
+    resume: rows whose logs are complete are read back (`_evaluate_rows`)."""
+    st = _setup(_run_config(ckpt, cli_cfg), ckpt, episodes, rows, instructions, batch, ticks, families,
+                load_params=not resume)
+    results, extra, failures, _ = _evaluate_rows(st, Path(out_dir), families, instructions, resume=resume)
     return RowResults(st, results, extra, failures)
 
 
@@ -197,10 +249,11 @@ def write_table2(out_dir: str | Path, parts: Sequence[RowResults], *, ckpt: Opti
 def run_table2(out_dir: str | Path, *, ckpt: Optional[str] = None, episodes: Optional[int] = None,
                rows: Optional[Sequence[str]] = None, instructions: Optional[str] = None,
                batch: Optional[int] = None, ticks: Optional[int] = None, families: Sequence[str] = ("A", "B", "C", "D"),
-               video: bool = True, cli_cfg=None) -> Path:
-    """Evaluate every requested row of Table 2 and write the report into `out_dir`; returns report.md."""
+               video: bool = True, cli_cfg=None, resume: bool = False) -> Path:
+    """Evaluate every requested row of Table 2 and write the report into `out_dir`; returns report.md.
+    resume: rows already complete in out_dir/logs are read back instead of rerun."""
     part = evaluate_rows(out_dir, ckpt=ckpt, episodes=episodes, rows=rows, instructions=instructions, batch=batch,
-                         ticks=ticks, families=families, cli_cfg=cli_cfg)
+                         ticks=ticks, families=families, cli_cfg=cli_cfg, resume=resume)
     return write_table2(out_dir, [part], ckpt=ckpt, instructions=instructions, families=families, video=video)
 
 
