@@ -73,9 +73,10 @@ class StreamConfig:
 
 PRESETS: dict[str, SimConfig] = {
     "tiny": SimConfig(num_envs=4),
-    "small": SimConfig(num_envs=256),
-    "base": SimConfig(num_envs=1024),
-    "pi05": SimConfig(num_envs=1024),
+    # The stream families need 8 object slots (two of each kind); `tiny` keeps 4 for fast unit tests.
+    "small": SimConfig(num_envs=256, num_slots=8),
+    "base": SimConfig(num_envs=1024, num_slots=8),
+    "pi05": SimConfig(num_envs=1024, num_slots=8),
 }
 
 STREAM_PRESETS: dict[str, StreamConfig] = {
