@@ -61,31 +61,43 @@ def _validate(tpl: Mapping, source: str) -> None:
                 raise ConfigError(f"{source}: {k}.{split}: expected {len(names)} words")
     for kind in KINDS:
         for split in SPLITS:
-            for t in tpl[kind][split]:
-                try:
-                    t.format(**{s: "x" for s in _SLOTS[kind]})
-                except (KeyError, IndexError, ValueError) as e:
-                    raise ConfigError(f"{source}: {kind}.{split}: template {t!r} uses an unknown placeholder "
-                                      f"{e}; expected only {{{'}, {'.join(_SLOTS[kind])}}}") from None
+            check_placeholders(source, f"{kind}.{split}", tpl[kind][split], _SLOTS[kind])
 
 
-@functools.lru_cache(maxsize=8)
-def templates(path: Optional[str] = None) -> Mapping:
-    """The template table: the package's default, or a user file with the same keys."""
+def check_placeholders(source: str, where: str, texts, slots) -> None:
+    """Every template in `texts` formats with exactly the placeholders `slots` (else a ConfigError
+    naming the file, the key and the template)."""
+    for t in texts:
+        try:
+            t.format(**{s: "x" for s in slots})
+        except (KeyError, IndexError, ValueError) as e:
+            raise ConfigError(f"{source}: {where}: template {t!r} uses an unknown placeholder "
+                              f"{e}; expected only {{{'}, {'.join(slots)}}}") from None
+
+
+def load_templates(path: Optional[str], package_file: str, field: str, validate) -> Mapping:
+    """A template table: the package's `sim_mjx/<package_file>`, or the user file `path` (`field`
+    names the setting in a missing-file error), parsed and checked by validate(tpl, source)."""
     if path is None:
-        text = resources.files("sim_mjx").joinpath("data/instructions.json").read_text()
-        source = "sim_mjx/data/instructions.json"
+        text = resources.files("sim_mjx").joinpath(package_file).read_text()
+        source = f"sim_mjx/{package_file}"
     else:
         p = Path(path)
         if not p.exists():
-            raise ConfigError(f"stream.instructions: file {p} not found")
+            raise ConfigError(f"{field}: file {p} not found")
         text, source = p.read_text(), str(p)
     try:
         tpl = json.loads(text)
     except json.JSONDecodeError as e:
         raise ConfigError(f"{source}: does not parse as JSON: {e}") from None
-    _validate(tpl, source)
+    validate(tpl, source)
     return tpl
+
+
+@functools.lru_cache(maxsize=8)
+def templates(path: Optional[str] = None) -> Mapping:
+    """The template table: the package's default, or a user file with the same keys."""
+    return load_templates(path, "data/instructions.json", "stream.instructions", _validate)
 
 
 def num_paraphrases(kind: int, split: str, path: Optional[str] = None) -> int:

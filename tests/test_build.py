@@ -7,10 +7,11 @@ import pytest
 
 from arms_jax import config
 from arms_jax.plumbing.errors import DataError
-from sim_mjx import objects, oracle, streams
+from sim_mjx import objects, streams
 from train import build, dataset as ds, mcap_io
 from train.config import DataConfig
 from train.data import Loader
+from tests.train_fixtures import random_tick_record
 
 T, S, H, W = 30, 8, 16, 16
 COMP = streams.Composer(slot_kind=tuple(objects.KINDS[s % 4] for s in range(S)), length=T, skill_ticks=6)
@@ -18,24 +19,9 @@ COMP = streams.Composer(slot_kind=tuple(objects.KINDS[s % 4] for s in range(S)),
 
 def _fake_rollout(seed: int):
     """A TickRecord [T] with known values (no physics) and the final oracle state."""
-    rng = np.random.default_rng(seed)
-    N = streams.MAX_INSTR
     ev_valid = np.zeros((T, 2), bool)
     ev_valid[10, 1] = ev_valid[20, 0] = True
-    rec = oracle.TickRecord(
-        action=rng.normal(size=(T, 14)).astype(np.float32), proprio=rng.normal(size=(T, 14)).astype(np.float32),
-        trigger=rng.random((T, N)) < 0.3, primitive=rng.integers(0, 8, (T, 2)).astype(np.int32),
-        collision=rng.random(T) < 0.1, min_dist=rng.random(T).astype(np.float32),
-        recall_target=np.full(T, -1, np.int32), arm_mode=rng.integers(0, 3, (T, 2)).astype(np.int32),
-        arm_slot=rng.integers(-1, S, (T, 2)).astype(np.int32), arm_dest=rng.integers(-1, 3, (T, 2)).astype(np.int32),
-        event_valid=ev_valid, event_uid=np.full((T, 2), 3, np.int32), event_class=np.full((T, 2), 5, np.int32),
-        event_dest=np.zeros((T, 2), np.int32), slot_obj=np.full((T, S), -1, np.int32),
-        containment=np.full((T, S), -1, np.int32), held_by=np.full((T, S), -1, np.int32),
-        arm_speed=rng.random((T, 2)).astype(np.float32), paused=np.zeros((T, 2), bool),
-        rgb=rng.integers(0, 255, (T, H, W, 3), dtype=np.uint8),
-        depth=rng.random((T, H, W)).astype(np.float16), seg=rng.integers(-6, S, (T, H, W)).astype(np.int32))
-    os = jax.tree.map(np.asarray, oracle.init(type("S", (), {"home_qpos14": np.zeros(14)})()))
-    return rec, os
+    return random_tick_record(seed, T, S, H, W, ev_valid, trigger_p=0.3, collision_p=0.1, event_uid=3, event_class=5)
 
 
 @pytest.fixture(scope="module")

@@ -79,3 +79,26 @@ def tiny_cfg(**overrides: str) -> config.RunConfig:
             "train.log_every": "1",
             "train.eval_every": "2", "train.eval_batches": "1", "train.checkpoint_every": "2", **DATA}
     return config.override(config.preset("tiny"), {**base, **overrides})
+
+
+def random_tick_record(seed: int, T: int, S: int, H: int, W: int, ev_valid: np.ndarray, *, trigger_p: float,
+                       collision_p: float, event_uid: int, event_class: int):
+    """(TickRecord [T] with random module labels and the given completion ticks, an initial oracle
+    state): a fake rollout for shard-level tests (no physics)."""
+    rng = np.random.default_rng(seed)
+    N = streams.MAX_INSTR
+    rec = oracle.TickRecord(
+        action=rng.normal(size=(T, 14)).astype(np.float32), proprio=rng.normal(size=(T, 14)).astype(np.float32),
+        trigger=rng.random((T, N)) < trigger_p, primitive=rng.integers(0, 8, (T, 2)).astype(np.int32),
+        collision=rng.random(T) < collision_p, min_dist=rng.random(T).astype(np.float32),
+        recall_target=np.full(T, -1, np.int32), arm_mode=rng.integers(0, 3, (T, 2)).astype(np.int32),
+        arm_slot=rng.integers(-1, S, (T, 2)).astype(np.int32), arm_dest=rng.integers(-1, 3, (T, 2)).astype(np.int32),
+        event_valid=ev_valid, event_uid=np.full((T, 2), event_uid, np.int32),
+        event_class=np.full((T, 2), event_class, np.int32),
+        event_dest=np.zeros((T, 2), np.int32), slot_obj=np.full((T, S), -1, np.int32),
+        containment=np.full((T, S), -1, np.int32), held_by=np.full((T, S), -1, np.int32),
+        arm_speed=rng.random((T, 2)).astype(np.float32), paused=np.zeros((T, 2), bool),
+        rgb=rng.integers(0, 255, (T, H, W, 3), dtype=np.uint8),
+        depth=rng.random((T, H, W)).astype(np.float16), seg=rng.integers(-6, S, (T, H, W)).astype(np.int32))
+    os = jax.tree.map(np.asarray, oracle.init(type("S", (), {"home_qpos14": np.zeros(14)})()))
+    return rec, os

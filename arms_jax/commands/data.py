@@ -4,18 +4,23 @@ from __future__ import annotations
 import argparse
 import json
 
-HELP = "build the ARMS dataset from oracle rollouts (resumable), inspect, validate, export to LeRobot"
+HELP = ("build the ARMS dataset (staged streams, skill demos) from oracle rollouts (resumable), inspect, validate, "
+        "export to LeRobot")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="data_cmd", metavar="ACTION", required=True)
-    b = sub.add_parser("build", help="generate N staged streams with the oracle into DIR (resumes)")
-    b.add_argument("--streams", type=int, required=True, help="number of streams (families A-D in turn)")
+    b = sub.add_parser("build", help="generate staged streams and/or skill demos with the oracle into DIR (resumes)")
+    b.add_argument("--streams", type=int, default=0, help="number of staged streams (families A-D in turn)")
+    b.add_argument("--skills", type=int, default=0,
+                   help="number of short skill demos (the six skills of sim_mjx.skill_demos in turn)")
     b.add_argument("--out", required=True, metavar="DIR")
     b.add_argument("--batch", type=int, default=8, help="streams rolled out together (vmap)")
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--instructions", default=None, metavar="FILE", help="instruction template file")
-    i = sub.add_parser("inspect", help="table of streams, ticks, events per family, label balance")
+    b.add_argument("--skill-instructions", default=None, metavar="FILE",
+                   help="skill instruction template file (default sim_mjx/data/skills.json)")
+    i = sub.add_parser("inspect", help="table of streams, ticks, events per family, skill demos, label balance")
     i.add_argument("dir", metavar="DIR")
     i.add_argument("--json", action="store_true")
     v = sub.add_parser("validate", help="check the index and every shard; exit 1 if any is bad")
@@ -31,15 +36,28 @@ def run(args: argparse.Namespace) -> int:
     from train import dataset as ds
     if args.data_cmd == "build":
         from train.build import build
-        out = build(args.out, args.cfg, streams_n=args.streams, batch=args.batch, seed=args.seed,
-                    instructions_path=args.instructions)
+        out = build(args.out, args.cfg, streams_n=args.streams, skills_n=args.skills, batch=args.batch,
+                    seed=args.seed, instructions_path=args.instructions, skill_instructions=args.skill_instructions)
         rate = out["stream_ticks_per_s"]
-        print(f"wrote {out['built']} streams ({out['skipped']} already complete) to {out['dir']}"
+        what = " and ".join(f"{n} {w}" for n, w in ((out["streams_built"], "streams"),
+                                                     (out["skills_built"], "skill demos")) if n) or "nothing"
+        print(f"wrote {what} ({out['skipped']} already complete) to {out['dir']}"
               + (f", {rate:.0f} stream-ticks/s" if rate else "") + f"; fingerprint {out['fingerprint']}")
+        if out["skill_success"]:
+            print("skill demos that succeeded: " + ", ".join(f"{k} {ok}/{n}" for k, (ok, n) in
+                                                             out["skill_success"].items()))
         return 0
     if args.data_cmd == "inspect":
+        from train.build import format_skill_summary, skill_summary
         info = ds.inspect(args.dir)
-        print(json.dumps(info, indent=2) if args.json else ds.format_inspect(info))
+        info["skills"] = skill_summary(args.dir)
+        if args.json:
+            print(json.dumps(info, indent=2))
+        else:
+            text = ds.format_inspect(info)
+            skills = format_skill_summary(info["skills"])
+            print(text + ("\nskill demos (success: the target ended in its receptacle, moved by the expected arm, "
+                          "distractors untouched)\n" + skills if skills else ""))
         return 0
     if args.data_cmd == "validate":
         report = ds.validate(args.dir, decode_frames=args.decode)
