@@ -62,24 +62,48 @@ def _text_lines(t: int, rec: dict, served, names: dict, gate_key: str) -> list[s
             f"memory: {mem}", f"arm-arm {rec['min_dist'][t] * 100:.1f} cm"]
 
 
+def _overlaid(img: np.ndarray, text: Sequence[str]) -> np.ndarray:
+    """One RGB frame [H, W, 3] upscaled by SCALE with its overlay lines, as BGR (OpenCV's order)."""
+    import cv2
+    h, w = img.shape[0] * SCALE, img.shape[1] * SCALE
+    big = cv2.cvtColor(cv2.resize(img, (w, h), interpolation=cv2.INTER_NEAREST), cv2.COLOR_RGB2BGR)
+    for i, s in enumerate(text):
+        cv2.putText(big, s, (8, 20 + 20 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    return big
+
+
 def write_mp4(path: Path, frames: np.ndarray, lines: Sequence[Sequence[str]]) -> Path:
     """Write frames [T, H, W, 3] (RGB) upscaled with one overlay block per frame."""
     import cv2
     h, w = frames.shape[1] * SCALE, frames.shape[2] * SCALE
     vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), VIDEO_FPS, (w, h))
     for img, text in zip(frames, lines):
-        big = cv2.resize(img, (w, h), interpolation=cv2.INTER_NEAREST)
-        big = cv2.cvtColor(big, cv2.COLOR_RGB2BGR)
-        for i, s in enumerate(text):
-            cv2.putText(big, s, (8, 20 + 20 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
-        vw.write(big)
+        vw.write(_overlaid(img, text))
     vw.release()
     return path
 
 
+def write_frame_grid(path: Path, frames: np.ndarray, lines: Sequence[Sequence[str]], n: int = 8,
+                     cols: int = 4) -> Path:
+    """A PNG of n frames evenly spaced over frames [T, H, W, 3], with their overlays, `cols` per row
+    (the video at a glance, for a README or a report)."""
+    import cv2
+
+    from arms_jax.plumbing.rundir import atomic_write_bytes
+    pick = np.unique(np.linspace(0, len(frames) - 1, min(n, len(frames))).round().astype(int))
+    tiles = [_overlaid(frames[i], lines[i]) for i in pick]
+    tiles += [np.zeros_like(tiles[0])] * (-len(tiles) % cols)
+    grid = np.concatenate([np.concatenate(tiles[r:r + cols], axis=1) for r in range(0, len(tiles), cols)], axis=0)
+    ok, png = cv2.imencode(".png", grid)
+    if not ok:
+        raise RuntimeError(f"{path}: PNG encoding failed")
+    return atomic_write_bytes(path, png.tobytes())
+
+
 def family_videos(out_dir, env, comp, cfg, *, agent: online.Agent, results_row: str, ticks: int,
                   families: Sequence[str] = streams.FAMILIES) -> list[str]:
-    """One MP4 per family (episode 0 of each) of `agent`; returns the file paths."""
+    """One MP4 per family (episode 0 of each) of `agent`, and beside each a PNG grid of 8 of its
+    frames (`write_frame_grid`); returns the MP4 paths."""
     plan = [(online.FAMILY_INDEX[f], 0) for f in families]
     programs, keys = online.compose_episodes(comp, cfg.seed, [p[0] for p in plan], [p[1] for p in plan])
     run = online.rollout(env, _with_pose(agent), programs, keys, ticks, split=cfg.split, desc="video")
@@ -99,4 +123,5 @@ def family_videos(out_dir, env, comp, cfg, *, agent: online.Agent, results_row: 
         lines = [_text_lines(t, rec, served, names, gate_key) for t in ts]
         name = f"{results_row.split(' ')[0].lower()}_family_{fam}.mp4".replace("/", "_")
         paths.append(str(write_mp4(Path(out_dir) / name, frames, lines)))
+        write_frame_grid((Path(out_dir) / name).with_suffix(".png"), frames, lines)
     return paths

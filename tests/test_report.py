@@ -103,6 +103,13 @@ def test_video_overlays_and_mp4(tmp_path):
     while cap.read()[0]:
         n += 1
     assert n == 5
+    # The frame grid: 8 requested of 5 frames -> all 5, 4 per row, padded to 2 rows of upscaled tiles.
+    frames[3, :, :8] = 90                                   # frame 3's left half: tile (row 0, col 3)
+    grid = cv2.imread(str(video.write_frame_grid(tmp_path / "x.png", frames, [["hi"]] * 5)))
+    h, w = 12 * video.SCALE, 16 * video.SCALE
+    assert grid.shape == (2 * h, 4 * w, 3)
+    assert grid[h - 2, 3 * w + 2, 0] == 90 and grid[h - 2, 3 * w + w - 2, 0] == 200   # below the text
+    assert grid[h + 2:, w:].max() == 0                      # the padding tiles are black
 
 
 def test_long_report_retention_and_bounded_memory(tmp_path):
