@@ -40,6 +40,7 @@ import numpy as np
 
 from arms_jax.plumbing.errors import ConfigError, SimError, did_you_mean
 from arms_jax.plumbing.sections import check_section
+from sim_mjx import precision
 
 BACKGROUND = -1
 LEFT_ARM = -2
@@ -361,6 +362,7 @@ def _render_jax(scene: Any, mjx_model: Any, data: Any, tb: _Tables, cam: int):
     return rgb.reshape(h, w, 3), depth.reshape(h, w), seg.reshape(h, w)
 
 
+@precision.physics
 def render(scene: Any, mjx_model: Any, data: Any, cfg: Any, *, impl: str | None = None):
     """One env's head-camera frame.
 
@@ -377,6 +379,7 @@ def render(scene: Any, mjx_model: Any, data: Any, cfg: Any, *, impl: str | None 
     return _render_jax(scene, mjx_model, data, tables(scene, cfg), scene.head_cam)
 
 
+@precision.physics
 def render_batch(scene: Any, mjx_model: Any, data: Any, cfg: Any, *, impl: str | None = None):
     """Frames of a batch of envs: `data` has a leading axis B; returns [B,H,W,3], [B,H,W], [B,H,W]."""
     impl = check_camera_config(cfg, impl)

@@ -35,6 +35,7 @@ import mujoco
 import numpy as np
 
 from arms_jax.plumbing.errors import ConfigError, SimError
+from sim_mjx import precision
 
 _G = mujoco.mjtGeom
 _SEGMENT = (int(_G.mjGEOM_SPHERE), int(_G.mjGEOM_CAPSULE))
@@ -216,6 +217,7 @@ def pair_distances(scene: Any, geom_xpos, geom_xmat, geom_size) -> jax.Array:
 # ----------------------------------------------------------------------------- queries
 
 
+@precision.physics
 def arm_distance(scene: Any, mjx_model: Any, data: Any) -> jax.Array:
     """f32[]: min signed distance (m) between the two arms at the current pose of one env.
 
@@ -244,6 +246,7 @@ def check_plan(plan_shape: tuple, cfg: Any) -> int:
     return h
 
 
+@precision.physics
 def plan_distance(scene: Any, mjx_model: Any, data: Any, plan, cfg: Optional[Any] = None):
     """Arm-arm distance along the intended motion of one env.
 

@@ -23,7 +23,7 @@ import numpy as np
 from mujoco import mjx
 
 from arms_jax.plumbing.errors import SimError
-from sim_mjx import objects
+from sim_mjx import objects, precision
 from sim_mjx.config import SimConfig
 from sim_mjx.scene import Scene, build_scene, slot_model
 
@@ -132,6 +132,7 @@ class DualArmEnv:
         return obs, info
 
     # ---- brax-style API --------------------------------------------------------------------------
+    @precision.physics
     def reset(self, rng: jax.Array) -> State:
         """Home pose, every slot parked and empty, t = 0."""
         S = self.scene.num_slots
@@ -143,6 +144,7 @@ class DualArmEnv:
         return State(pipeline_state=data, obs=obs, reward=jnp.zeros(()), done=jnp.zeros(()),
                      metrics={"nan_resets": jnp.zeros((), jnp.int32)}, info=info)
 
+    @precision.physics
     def step(self, state: State, action: jax.Array) -> State:
         """One control tick. action: f32[14] joint-position targets (ALOHA order), clipped to the ctrl range."""
         info = state.info

@@ -35,7 +35,7 @@ import numpy as np
 
 from arms_jax.plumbing.errors import ConfigError
 from arms_jax.plumbing.sections import check_section, ranged
-from sim_mjx import ik, objects
+from sim_mjx import ik, objects, precision
 from sim_mjx.scene import Scene
 
 PRIMITIVES = ("idle", "reach", "grasp", "lift", "transport", "place", "release", "retreat")
@@ -371,6 +371,7 @@ def _arm_step(cfg: ExpertConfig, c: _Constants, mjx_model, data, arm, g, st: Arm
     return plan[0], plan, st, primitive, event
 
 
+@precision.physics
 def expert_step(scene: Scene, mjx_model, data, state: ExpertState, commands: Command,
                 cfg: ExpertConfig = ExpertConfig()):
     """One control tick of the expert for one env (vmap over envs).

@@ -165,3 +165,42 @@ def test_bad_plan_and_horizon(scene):
         contacts.plan_distance(scene, mm, dx, jnp.zeros((4, 14)), cfg)
     with pytest.raises(ConfigError, match=r"\[P, 14\]"):
         contacts.plan_distance(scene, mm, dx, jnp.zeros((8, 12)), cfg)
+
+
+def test_world_math_traces_with_full_float32_matmul_precision(scene):
+    """GPUs run float32 dots in TF32 by default; the contact queries (and the env step, IK and camera,
+    decorated the same way) must trace every dot at HIGHEST precision, whatever the caller's default."""
+    from sim_mjx import precision
+
+    @precision.physics
+    def f(a, b):
+        return a @ b
+    x = jnp.ones((3, 3), jnp.float32)
+    assert "HIGHEST" in str(jax.make_jaxpr(f)(x, x))
+    assert "HIGHEST" not in str(jax.make_jaxpr(lambda a, b: a @ b)(x, x))
+    mm = scene.mjx_model("jax")
+    m, d = scene.model, mujoco.MjData(scene.model)
+    mujoco.mj_forward(m, d)
+    dx = mjx.put_data(m, d)
+    plan = jnp.tile(jnp.asarray(scene.home_qpos14, jnp.float32), (scene.cfg.contact_horizon, 1))
+    with jax.default_matmul_precision("bfloat16"):                    # a caller's low default ...
+        text = str(jax.make_jaxpr(lambda dd, p: contacts.plan_distance(scene, mm, dd, p))(dx, plan))
+    assert text                                                      # (traced)
+    with jax.default_matmul_precision("bfloat16"):
+        closed = jax.make_jaxpr(lambda dd, p: contacts.plan_distance(scene, mm, dd, p))(dx, plan)
+    precs = _dot_precisions(closed.jaxpr)
+    assert precs and all("HIGHEST" in str(p_) for p_ in precs)        # ... does not reach the world's dots
+
+
+def _dot_precisions(jaxpr) -> list:
+    """The `precision` param of every dot_general in a jaxpr, nested jaxprs included."""
+    out = []
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "dot_general":
+            out.append(eqn.params["precision"])
+        for v in eqn.params.values():
+            for sub in (v if isinstance(v, (tuple, list)) else (v,)):
+                inner = getattr(sub, "jaxpr", None)
+                if inner is not None:
+                    out += _dot_precisions(getattr(inner, "jaxpr", inner))
+    return out
