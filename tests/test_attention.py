@@ -143,8 +143,10 @@ def _run_model(cfg, params, x, m, x_t):
     return out_p, v, v_dec, grads
 
 
-@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
-@pytest.mark.parametrize("n,kh", [(2, 1), (4, 2)])
+# Two of the four (dtype, heads) cases in the default run (MQA in fp32, GQA in bf16); all with -m slow.
+@pytest.mark.parametrize("dtype,n,kh", [("float32", 2, 1), ("bfloat16", 4, 2),
+                                        pytest.param("bfloat16", 2, 1, marks=pytest.mark.slow),
+                                        pytest.param("float32", 4, 2, marks=pytest.mark.slow)])
 def test_model_on_fused_path_matches_einsum(fused_as_cudnn, dtype, n, kh):
     """Joint pass, KV-cache decode and flow-loss gradients agree with the einsum path (vit included)."""
     base = dataclasses.replace(PRESETS["tiny"], dtype=dtype, num_heads=n, num_kv_heads=kh)
@@ -256,7 +258,8 @@ def test_config_rules_for_attention_and_remat_policy():
 
 # ----------------------------------------------------------------------------- remat policies
 
-@pytest.mark.parametrize("policy", L.REMAT_POLICIES)
+@pytest.mark.parametrize("policy", [p if p == "dots_no_batch" else pytest.param(p, marks=pytest.mark.slow)
+                                    for p in L.REMAT_POLICIES])
 def test_remat_policies_keep_values_and_gradients(policy):
     cfg = dataclasses.replace(PRESETS["tiny"], attention_impl="xla")
     params, x, m, _ = _model_case(cfg)

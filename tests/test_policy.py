@@ -294,11 +294,10 @@ def test_vmap_over_8_equals_8_single_runs(policy, params):
     calls = np.asarray(vmapped[0].backbone_calls)
     assert (calls >= 2).all() and (calls < T).all()                   # event-driven, not every tick
     # The woken envs decided 3 at a time (gathered, several chunks on busy ticks) == the whole batch.
+    assert policy.policy_cfg.decide_chunk >= 8                        # `batched` ran the whole-batch path
     chunked = Policy(dataclasses.replace(policy.policy_cfg, decide_chunk=3), policy.model_cfg, policy.num_slots,
                      policy.scene)
-    whole = Policy(dataclasses.replace(policy.policy_cfg, decide_chunk=0), policy.model_cfg, policy.num_slots,
-                   policy.scene)
-    ref = scan_batch(whole, params, ps_b, jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), seq_b))
+    ref = batched
     got = scan_batch(chunked, params, ps_b, jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), seq_b))
     woke = np.asarray(ref[1][1]["backbone_called"]).sum(1)            # [T] envs woken per tick
     np.testing.assert_allclose(np.asarray(got[1][0]), np.asarray(ref[1][0]), rtol=1e-5, atol=1e-5)

@@ -57,9 +57,15 @@ def test_cli_trains_end_to_end(data, tmp_path):
                       "--no-progress", *overrides]) == 1
 
 
-def test_resume_is_bit_exact(data, tmp_path):
+@pytest.fixture(scope="module")
+def straight(data, tmp_path_factory):
+    """One uninterrupted 6-step run (eval every 3 steps): what every interrupted run must equal."""
+    return loop.train(tiny_cfg(**{"train.eval_every": "3"}), data, tmp_path_factory.mktemp("straight") / "run",
+                      progress=False)
+
+
+def test_resume_is_bit_exact(data, tmp_path, straight):
     cfg = tiny_cfg(**{"train.eval_every": "3"})
-    straight = loop.train(cfg, data, tmp_path / "straight", progress=False)
     first = loop.train(cfg, data, tmp_path / "split", stop_at=3, progress=False)  # stops mid-segment
     assert first.step == 3 and checkpoint.latest(tmp_path / "split" / "checkpoints") == 3
     second = loop.train(cfg, data, tmp_path / "split", resume=True, progress=False)
@@ -73,9 +79,8 @@ def test_resume_is_bit_exact(data, tmp_path):
     assert steps == list(range(1, 7))
 
 
-def test_time_limit_ends_a_segment_that_resumes_exactly(data, tmp_path):
+def test_time_limit_ends_a_segment_that_resumes_exactly(data, tmp_path, straight):
     cfg = tiny_cfg(**{"train.eval_every": "3"})
-    straight = loop.train(cfg, data, tmp_path / "straight", progress=False)
     # A limit already spent after the first step: that step ends the segment, with a checkpoint.
     first = loop.train(cfg, data, tmp_path / "seg", time_limit=1e-6, progress=False)
     assert first.step == 1 and checkpoint.latest(tmp_path / "seg" / "checkpoints") == 1
