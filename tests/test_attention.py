@@ -143,8 +143,9 @@ def _run_model(cfg, params, x, m, x_t):
     return out_p, v, v_dec, grads
 
 
-# Two of the four (dtype, heads) cases in the default run (MQA in fp32, GQA in bf16); all with -m slow.
-@pytest.mark.parametrize("dtype,n,kh", [("float32", 2, 1), ("bfloat16", 4, 2),
+# One of the four (dtype, heads) cases in the default run (GQA in bf16; the fp32 and MQA cases of the
+# attention itself are covered above at layer level); all four with -m slow.
+@pytest.mark.parametrize("dtype,n,kh", [("bfloat16", 4, 2), pytest.param("float32", 2, 1, marks=pytest.mark.slow),
                                         pytest.param("bfloat16", 2, 1, marks=pytest.mark.slow),
                                         pytest.param("float32", 4, 2, marks=pytest.mark.slow)])
 def test_model_on_fused_path_matches_einsum(fused_as_cudnn, dtype, n, kh):

@@ -95,9 +95,9 @@ def test_decision_fraction_draws_begin_ticks_that_often(fake):
     assert int(es.max()) == 1
     b = live.sample(sparse, jax.random.key(2), 64, dataclasses.replace(dcfg, decision_fraction=0.5))
     assert 0.3 < float((np.asarray(b["labels"]["arm_mode"]) == 1).any(-1).mean()) < 0.7
-    none = pool._replace(labels={**pool.labels, "arm_mode": jnp.full_like(pool.labels["arm_mode"], 2)})
-    b = live.sample(none, jax.random.key(2), 64, dataclasses.replace(dcfg, decision_fraction=0.5))
-    assert np.isfinite(np.asarray(b["proprio"])).all()                  # no decision ticks: uniform, no NaN index
+    es, ts = live.draw(jax.random.key(0), sparse.filled, TICKS, 500, jnp.zeros_like(dec), 0.5)
+    np.testing.assert_array_equal(np.stack([es, ts]),                   # no decision ticks: the uniform draw
+                                  np.stack(live.draw(jax.random.key(0), sparse.filled, TICKS, 500)))
 
 
 def test_decision_repeats_keep_every_tick_and_reach_the_fraction():
