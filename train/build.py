@@ -278,30 +278,26 @@ def build(out_dir: str | Path, cfg, *, streams_n: int = 0, skills_n: int = 0, ba
     if todo or skill_todo:
         builder = Builder(cfg, batch=min(batch, max(len(todo), len(skill_todo))))
         total = len(todo) * builder.comp.length + (len(skill_todo) * builder.skill_comp.length if skill_todo else 0)
+        jobs = ((todo, builder.rollout, stream_id,
+                 lambda i, prog, rec, os: to_record(i, seed, prog, rec, os, run_config, "train", instructions_path,
+                                                    splits[stream_id(i)])),
+                (skill_todo, builder.rollout_skills, skill_id,
+                 lambda i, demo, rec, os: to_skill_record(i, seed, demo, rec, os, run_config, "train",
+                                                          skill_instructions, splits[skill_id(i)])))
         with bar(total=total, desc="arms data build", unit="tick", disable=None if progress else True) as pb:
-            for b0 in range(0, len(todo), builder.batch):
-                part = todo[b0:b0 + builder.batch]
-                progs, recs, os = builder.rollout(part, seed, on_chunk=pb.update)
-                for j, i in enumerate(part):
-                    take = lambda x: x[j]  # noqa: E731
-                    rec = to_record(i, seed, jax.tree.map(take, progs), jax.tree.map(take, recs),
-                                    jax.tree.map(take, os), run_config, "train", instructions_path,
-                                    splits[stream_id(i)])
-                    mcap_io.write_stream(ds.shard_path(out, stream_id(i)), rec, jpeg_quality=cfg.data.jpeg_quality)
-                    ticks += rec.ticks
-            for b0 in range(0, len(skill_todo), builder.batch):
-                part = skill_todo[b0:b0 + builder.batch]
-                demos, recs, os = builder.rollout_skills(part, seed, on_chunk=pb.update)
-                for j, i in enumerate(part):
-                    take = lambda x: x[j]  # noqa: E731
-                    rec = to_skill_record(i, seed, jax.tree.map(take, demos), jax.tree.map(take, recs),
-                                          jax.tree.map(take, os), run_config, "train", skill_instructions,
-                                          splits[skill_id(i)])
-                    mcap_io.write_stream(ds.shard_path(out, skill_id(i)), rec, jpeg_quality=cfg.data.jpeg_quality)
-                    tally = success.setdefault(rec.meta["skill"], [0, 0])
-                    tally[0] += int(rec.meta["outcome"]["success"])
-                    tally[1] += 1
-                    ticks += rec.ticks
+            for numbers, rollout, id_of, record in jobs:
+                for b0 in range(0, len(numbers), builder.batch):
+                    part = numbers[b0:b0 + builder.batch]
+                    programs, recs, os = rollout(part, seed, on_chunk=pb.update)
+                    for j, i in enumerate(part):
+                        take = lambda x: x[j]  # noqa: E731
+                        rec = record(i, *(jax.tree.map(take, t) for t in (programs, recs, os)))
+                        mcap_io.write_stream(ds.shard_path(out, id_of(i)), rec, jpeg_quality=cfg.data.jpeg_quality)
+                        ticks += rec.ticks
+                        if "skill" in rec.meta:
+                            tally = success.setdefault(rec.meta["skill"], [0, 0])
+                            tally[0] += int(rec.meta["outcome"]["success"])
+                            tally[1] += 1
     wall = time.perf_counter() - t0
     index = ds.build_index(out, seed=cfg.data.split_seed, val_fraction=cfg.data.val_fraction)
     built = len(todo) + len(skill_todo)
