@@ -65,8 +65,8 @@ def _validate(tpl: Mapping, source: str) -> None:
 
 
 def check_placeholders(source: str, where: str, texts, slots) -> None:
-    """Every template in `texts` formats with exactly the placeholders `slots` (else a ConfigError
-    naming the file, the key and the template)."""
+    """Every template in `texts` uses only placeholders from `slots` (else a ConfigError naming the
+    file, the key and the template)."""
     for t in texts:
         try:
             t.format(**{s: "x" for s in slots})

@@ -178,8 +178,8 @@ def test_cudnn_path_traces_through_model_with_device_checks_stubbed(monkeypatch)
     """
     from jax._src.cudnn import fused_attention_stablehlo as C
     for name in ("check_cudnn_version", "check_compute_capability"):
-        if not hasattr(C, name):
-            pytest.skip(f"jax internals changed: no {name}")
+        # jax is pinned (pyproject.toml): a moved internal means this check must be updated, not skipped
+        assert hasattr(C, name), f"jax internals changed: no {name} in {C.__name__}; update this test's stubs"
     monkeypatch.setattr(C, "check_cudnn_version", lambda: 90800)
     monkeypatch.setattr(C, "check_compute_capability", lambda c: True)
     if hasattr(C, "is_cuda_compute_capability_equal"):

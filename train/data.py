@@ -46,8 +46,9 @@ BEGIN = 1   # the "begin" id of the arm_mode label (models.heads.ARM_MODES, sim_
 
 
 def decision_ticks(arm_mode: np.ndarray) -> np.ndarray:
-    """arm_mode [..., T, 2] (the per-arm mode label) -> bool [..., T]: ticks where some arm begins a task."""
-    return (np.asarray(arm_mode) == BEGIN).any(-1)
+    """arm_mode [..., T, 2] (the per-arm mode label; numpy or jax) -> bool [..., T]: ticks where some arm
+    begins a task."""
+    return (arm_mode == BEGIN).any(-1)
 
 
 def decision_repeats(is_decision: np.ndarray, fraction: float, rng: np.random.Generator) -> np.ndarray:

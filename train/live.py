@@ -53,7 +53,7 @@ from arms_jax.plumbing.progress import bar
 from sim_mjx import objects, oracle, streams
 from train import build, mcap_io, normalize
 from train.config import DataConfig
-from train.data import BEGIN, KIND_IDS, QUERY_FIELDS, text_encoder
+from train.data import KIND_IDS, QUERY_FIELDS, decision_ticks, text_encoder
 
 VAL_OFFSET = 1 << 24         # validation stream numbers start here (disjoint from training streams)
 # Every verb and class the oracle can produce, sorted as the Loader sorts a dataset's names.
@@ -219,7 +219,7 @@ def draw(key: jax.Array, filled: jax.Array, ticks: int, n: int, decision: Option
 def sample(pool: StreamPool, key: jax.Array, n: int, cfg: DataConfig, vocab=VOCAB) -> dict:
     """A batch of n windows drawn by `draw` from the pool (traceable): uniform, or with
     `cfg.decision_fraction` of them at decision ticks."""
-    decision = (pool.labels["arm_mode"] == BEGIN).any(-1) if cfg.decision_fraction > 0 else None
+    decision = decision_ticks(pool.labels["arm_mode"]) if cfg.decision_fraction > 0 else None
     es, ts = draw(key, pool.filled, pool.proprio.shape[1], n, decision, cfg.decision_fraction)
     return cut_batch(pool, es, ts, cfg, vocab)
 
