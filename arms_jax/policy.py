@@ -67,7 +67,9 @@ class PolicyState:
     memory: memory.Memory. gate_on bool[N] last gate outputs; collision bool[] last collision flag.
     Per arm [2]: arm_open (has a latched task), arm_slot / arm_uid / arm_dest (its target; -1 none),
     arm_mode (last decided mode), arm_hold (withheld), forced_hold (stopped by a hard interrupt),
-    ran_out (its work ended last tick), cmd_id (skills issued). queue f32[2,H,7], queue_idx i32[2]
+    ran_out (its work ended last tick), idle_ticks (ticks without a task since the backbone last
+    ran), cmd_id (skills issued). echo bool[]: a gate or instruction woke the backbone last tick.
+    queue f32[2,H,7], queue_idx i32[2]
     (flow executor). expert: sim_mjx.expert.ExpertState (skill executor; None for flow).
     recall_slot i32[] instruction slot of the newest recall (-1), recall_served bool[], recall_uid i32[]
     object id memory retrieval points to (-1). last_action f32[14]. key. backbone_calls, ticks i32[].
@@ -84,6 +86,8 @@ class PolicyState:
     arm_hold: jax.Array
     forced_hold: jax.Array
     ran_out: jax.Array
+    idle_ticks: jax.Array
+    echo: jax.Array
     cmd_id: jax.Array
     queue: jax.Array
     queue_idx: jax.Array
@@ -173,7 +177,8 @@ class Policy:
                                    pc.memory_mode),
             gate_on=jnp.zeros((NUM_INSTR,), bool), collision=jnp.zeros((), bool),
             arm_open=z2(False, bool), arm_slot=z2(-1), arm_uid=z2(-1), arm_dest=z2(-1), arm_mode=z2(WITHHOLD),
-            arm_hold=z2(False, bool), forced_hold=z2(False, bool), ran_out=z2(False, bool), cmd_id=z2(0),
+            arm_hold=z2(False, bool), forced_hold=z2(False, bool), ran_out=z2(False, bool), idle_ticks=z2(0),
+            echo=jnp.zeros((), bool), cmd_id=z2(0),
             queue=jnp.broadcast_to(_arm_cols(home14)[:, None], (NUM_ARMS, mc.action_horizon, 7)),
             queue_idx=z2(mc.action_horizon),
             expert=expert.expert_init(self.scene, home14) if pc.executor == "skill" else None,
@@ -245,9 +250,16 @@ class Policy:
 
         wake = {"gate": fire.any(), "instr": (obs.instr_new & obs.instr_spoken).any(),
                 "queue": (ps.ran_out | finished).any() & obs.instr_spoken.any(),
+                "idle": ((~ps.arm_open & (ps.idle_ticks >= pc.withhold_ticks)).any() & obs.instr_spoken.any()
+                         & (pc.withhold_ticks > 0)),
+                # what a new object or instruction makes possible is known a tick later (the camera
+                # frame shows an object placed at tick t from t + 1 on, and its pose settles then):
+                # a decision made on the event is asked once more on the next tick
+                "echo": ps.echo & pc.echo_wake,
                 "collision": (collision != ps.collision) & ps.arm_open.any() & pc.embodied_state,
                 "stride": (ps.ticks % max(pc.backbone_stride, 1) == 0) & (pc.backbone_stride > 0)}
         ps = dataclasses.replace(ps, memory=mem, gate_on=on, collision=collision,
+                                 echo=fire.any() | (obs.instr_new & obs.instr_spoken).any(),
                                  arm_open=ps.arm_open & ~finished, ran_out=ps.ran_out | finished,
                                  recall_slot=recall_slot.astype(jnp.int32), recall_served=served,
                                  recall_uid=recall_uid)
@@ -305,6 +317,7 @@ class Policy:
                                                                               (t.dest, dest)))
         ps = self._latch(ps, obs, mode, slot, dest, mode_logits, chunk)
         return dataclasses.replace(ps, key=key, backbone_calls=ps.backbone_calls + 1,
+                                   idle_ticks=jnp.zeros_like(ps.idle_ticks),
                                    decision={"mode": mode_logits, "slot": dl["slot"], "dest": dl["dest"]})
 
     def _latch(self, ps: PolicyState, obs: PolicyObs, mode, slot, dest, mode_logits, chunk) -> PolicyState:
@@ -371,7 +384,8 @@ class Policy:
         # a hard interrupt lasts until the interrupting arm's task closes
         forced = ps.forced_hold & ps.arm_open[::-1]
         action = act7.reshape(14)
-        ps = dataclasses.replace(ps, forced_hold=forced, last_action=action, ticks=ps.ticks + 1)
+        ps = dataclasses.replace(ps, forced_hold=forced, last_action=action, ticks=ps.ticks + 1,
+                                 idle_ticks=ps.idle_ticks + (~ps.arm_open).astype(jnp.int32))
         return action, ps, {"primitive": primitive, "paused": paused, "plan": plan}
 
     # ---- the tick -------------------------------------------------------------------------------------

@@ -30,6 +30,13 @@ class PolicyConfig:
     backbone_stride: 0 = event-driven (the backbone runs only when a gate
       fires, an instruction arrives or an arm's work runs out); n > 0 = also
       every n ticks (the Fixed-rate baseline; 1 = every tick).
+    withhold_ticks: an idle arm's "chunk" length: an arm without a task asks the backbone
+      again after this many ticks while any instruction is spoken, as an acting arm does
+      when its chunk runs out (0 = only on events; the oracle begins a task the moment it
+      is feasible, which need not be a tick the policy woke on).
+    echo_wake: the backbone runs again on the tick after a gate fires or an instruction
+      arrives: what the event makes possible is observable only then (the frame of an
+      object placed at tick t is rendered after t's physics step).
     gate_threshold: trigger probability above which a guard's gate is on.
     instr_len: tokens per instruction slot (tag + text).
     """
@@ -43,6 +50,8 @@ class PolicyConfig:
     # Control scheme (arms_jax.policy): how decisions become joint targets and when the backbone runs.
     executor: str = one_of("skill", ("skill", "flow"))
     backbone_stride: int = ranged(0, lo=0)
+    withhold_ticks: int = ranged(25, lo=0)
+    echo_wake: bool = True
     gate_threshold: float = ranged(0.5, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
     instr_len: int = ranged(64, lo=8)
     # Batched rollouts (Policy.batch_step): the backbone runs on the woken envs only, gathered

@@ -35,7 +35,7 @@ from arms_jax.policy_config import PolicyConfig
 from eval.online import UNKNOWN_PINCH, Agent, oracle_agent, world_facts
 from eval.rollout_log import MemoryClaim
 from models import tokenizer as tok
-from sim_mjx import objects, streams
+from sim_mjx import objects, oracle, streams
 
 FIXED_RATE_STRIDE = 10          # ticks between backbone calls of the Fixed-rate baseline (5 Hz at 50 Hz)
 MEMORYVLA_CAPACITY = 16         # the perceptual memory bank of the MemoryVLA-style baseline
@@ -59,6 +59,12 @@ ABLATIONS: dict[str, Callable[[PolicyConfig], PolicyConfig]] = {
 }
 ARMS, ORACLE = "ARMS", "Oracle / Human"
 TABLE2_ROWS = tuple(BASELINES) + (RECOGNITION_CONTROLLER, ARMS) + tuple(ABLATIONS) + (ORACLE,)
+# Diagnostic row (not in the default table): the ARMS policy with every module output forced to
+# what a shadow oracle, run on the same world, decides: the ceiling of the policy's wake logic,
+# latching and skill executor, i.e. what perfect heads would score. Needs no trained weights.
+ORACLE_DECISIONS = "ARMS with oracle decisions"
+DIAGNOSTIC_ROWS = (ORACLE_DECISIONS,)
+ALL_ROWS = TABLE2_ROWS + DIAGNOSTIC_ROWS
 
 # readouts kept per tick for the Probe protocol and the videos
 POLICY_RECORD = ("gate_on", "primitive", "collision", "recall_uid", "arm_open", "backbone_called",
@@ -71,10 +77,12 @@ def row_config(row: str, base: PolicyConfig) -> PolicyConfig:
         return base
     if row == RECOGNITION_CONTROLLER:
         return dataclasses.replace(base, memory_mode="none", embodied_state=False)
+    if row == ORACLE_DECISIONS:
+        return dataclasses.replace(base, backbone_stride=0)
     fn = BASELINES.get(row) or ABLATIONS.get(row)
     if fn is None:
-        raise ConfigError(f"eval row: expected one of {', '.join(TABLE2_ROWS)}, got {row!r}"
-                          + did_you_mean(row, TABLE2_ROWS))
+        raise ConfigError(f"eval row: expected one of {', '.join(ALL_ROWS)}, got {row!r}"
+                          + did_you_mean(row, ALL_ROWS))
     cfg = fn(base)
     cfg.validate()
     return cfg
@@ -102,7 +110,7 @@ class PolicyCarry(NamedTuple):
     ps: object                 # arms_jax.policy.PolicyState
     tracker: obs_lib.CompletionTracker
     pinch: jax.Array           # [2,3] last pinch points (arm speed)
-    controller: object         # NaiveController state (Recognition→Controller) or zeros
+    controller: object         # a controller's state (Recognition→Controller, oracle decisions) or zeros
 
 
 def memory_claims(mem) -> tuple[MemoryClaim, ...]:
@@ -138,16 +146,18 @@ def policy_agent(name: str, policy, params, split: str = "heldout", instructions
         return PolicyCarry(ps=policy.init_state(key, env.scene.home_qpos14),
                            tracker=obs_lib.tracker_init(env.scene.num_slots),
                            pinch=jnp.asarray(UNKNOWN_PINCH),
-                           controller=controller.init() if controller is not None else jnp.zeros(()))
+                           controller=controller.init(env) if controller is not None else jnp.zeros(()))
 
     def tick(env, params, states, carry: PolicyCarry, programs, extra):
+        unstaged = states
         states = jax.vmap(lambda s, p: streams.stage(env, s, p))(states, programs)
         tracker, done = jax.vmap(lambda s, t: obs_lib.track_completions(env, s, t))(states, carry.tracker)
         obs = jax.vmap(lambda s, p, i, m, d: obs_lib.observe(env, s, p, i, m, d, with_world=skill))(
             states, programs, extra["ids"], extra["mask"], done)
         ctrl = carry.controller
         if controller is not None:
-            ctrl, forced = jax.vmap(controller.decide)(ctrl, obs, programs)
+            ctrl, forced = jax.vmap(lambda c, o, p, s: controller.decide(env, c, o, p, s))(
+                ctrl, obs, programs, unstaged)
             obs = obs._replace(teacher=forced)
         action, ps, info = policy.batch_step(params, carry.ps, obs)
         if controller is not None:
@@ -184,10 +194,11 @@ class NaiveController:
     """
     num_slots: int
 
-    def init(self) -> ControllerState:
+    def init(self, env=None) -> ControllerState:
         return ControllerState(handled=jnp.zeros((self.num_slots,), bool), fired=jnp.zeros((), bool))
 
-    def decide(self, st: ControllerState, obs, program) -> tuple[ControllerState, obs_lib.Teacher]:
+    def decide(self, env, st: ControllerState, obs, program, state=None) -> tuple[ControllerState, obs_lib.Teacher]:
+        """One env: the decisions to force this tick (env and the world `state` are unused)."""
         visible = (obs.slot_uid >= 0) & ~st.handled
         newest = jnp.argmax(jnp.where(visible, obs.slot_uid, -1))
         spoken = obs.instr_spoken
@@ -204,6 +215,38 @@ class NaiveController:
         return st._replace(fired=info["gate_fire"].any())
 
 
+# ---------------------------------------------------------------- ARMS with oracle decisions
+
+@dataclasses.dataclass(frozen=True)
+class OracleDecisions:
+    """Forces every module of the policy with a shadow oracle's outputs on the same world.
+
+    Each tick the oracle (sim_mjx.oracle.tick) runs on a copy of the env state before
+    staging, as if it acted itself, and its labels become the `Teacher`: gate = its trigger
+    targets, embodied state = its primitive and collision flag, decisions = its per-arm mode,
+    slot and destination. The policy applies the decisions only when its own wake logic
+    runs the backbone, and executes them with its own skill executor, so the row scores
+    what perfect heads would: where it falls short of the Oracle row, the loss is in
+    the policy's wake / latch / executor design, not in learning. The oracle's stepped
+    copy is discarded; its task table drifts from the world where the policy does not
+    follow (a begin the policy never woke for, a preemption it cannot make).
+    """
+    cfg: oracle.OracleConfig = oracle.OracleConfig()
+
+    def init(self, env) -> oracle.OracleState:
+        return oracle.init(env.scene)
+
+    def decide(self, env, os: oracle.OracleState, obs, program, state) -> tuple[oracle.OracleState,
+                                                                                obs_lib.Teacher]:
+        """One env: (shadow oracle state, the Teacher of this tick)."""
+        _, os, rec = oracle.tick(env, self.cfg, state, os, program)
+        return os, obs_lib.teacher(trigger=rec.trigger, primitive=rec.primitive, collision=rec.collision,
+                                   mode=rec.arm_mode, slot=rec.arm_slot, dest=rec.arm_dest)
+
+    def observe(self, os: oracle.OracleState, info: dict) -> oracle.OracleState:
+        return os
+
+
 def make_agent(row: str, policy_cls, base_cfg: PolicyConfig, model_cfg, params, scene, split: str = "heldout",
                instructions_path: Optional[str] = None) -> Agent:
     """The Agent of any Table 2 row; `policy_cls` is arms_jax.policy.Policy (passed to keep imports light)."""
@@ -211,5 +254,6 @@ def make_agent(row: str, policy_cls, base_cfg: PolicyConfig, model_cfg, params, 
         return dataclasses.replace(oracle_agent(), name=ORACLE)
     cfg = row_config(row, base_cfg)
     policy = policy_cls(cfg, model_cfg, scene.num_slots, scene)
-    ctrl = NaiveController(scene.num_slots) if row == RECOGNITION_CONTROLLER else None
+    ctrl = (NaiveController(scene.num_slots) if row == RECOGNITION_CONTROLLER
+            else OracleDecisions() if row == ORACLE_DECISIONS else None)
     return policy_agent(row, policy, params, split, instructions_path, controller=ctrl)

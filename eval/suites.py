@@ -98,12 +98,14 @@ def _setup(cfg, ckpt, episodes, rows, instructions, batch, ticks, families, skil
     ecfg = cfg.eval if episodes is None else dataclasses.replace(cfg.eval, episodes_per_family=episodes)
     rows = tuple(rows) if rows else (baselines.TABLE2_ROWS if ckpt else (baselines.ORACLE,))
     for r in rows:
-        if r not in baselines.TABLE2_ROWS:
-            raise ConfigError(f"--rows: expected names from {', '.join(baselines.TABLE2_ROWS)}, got {r!r}"
-                              + did_you_mean(r, baselines.TABLE2_ROWS))
+        if r not in baselines.ALL_ROWS:
+            raise ConfigError(f"--rows: expected names from {', '.join(baselines.ALL_ROWS)}, got {r!r}"
+                              + did_you_mean(r, baselines.ALL_ROWS))
     learned = [r for r in rows if r != baselines.ORACLE]
-    if learned and ckpt is None:
-        raise ConfigError(f"--ckpt: rows {', '.join(learned)} need a trained run; only the Oracle runs without one")
+    trained = [r for r in learned if r not in baselines.DIAGNOSTIC_ROWS]
+    if trained and ckpt is None:
+        raise ConfigError(f"--ckpt: rows {', '.join(trained)} need a trained run; only the Oracle and "
+                          f"{', '.join(baselines.DIAGNOSTIC_ROWS)} run without one")
     sim = dataclasses.replace(cfg.sim, num_slots=max(cfg.sim.num_slots, 8), camera=bool(learned) or cfg.sim.camera)
     env = DualArmEnv(sim)
     # the oracle reads the world, not the camera: its row skips rendering (same scene, same physics)
@@ -112,21 +114,26 @@ def _setup(cfg, ckpt, episodes, rows, instructions, batch, ticks, families, skil
     T = ticks or cfg.stream.ticks
     comp = online.composer_for(env, T, ecfg.split, instructions, skill_ticks or cfg.stream.skill_ticks)
     B = batch or min(sim.num_envs, ecfg.episodes_per_family * len(families))
-    params, notes = None, []
+    st = _Setup(ckpt, cfg, ecfg, rows, env, oracle_env, comp, T, B, {}, [])
     if learned and load_params:
-        from arms_jax.policy import Policy
-        probe_policy = Policy(cfg.policy, cfg.model, env.scene.num_slots, env.scene)
-        params, notes = load_policy_params(ckpt, probe_policy)
-    return _Setup(ckpt, cfg, ecfg, rows, env, oracle_env, comp, T, B, {"params": params} if params else {}, notes)
+        _params(st)
+    return st
 
 
 def _params(st: _Setup):
-    """The checkpoint's policy params, read on first use (a resumed suite may need none)."""
+    """The checkpoint's policy params, read on first use (a resumed suite may need none). Without a
+    checkpoint (diagnostic rows only, every module output forced) freshly initialised ones."""
     if "params" not in st.params:
+        import jax
+
         from arms_jax.policy import Policy
         policy = Policy(st.cfg.policy, st.cfg.model, st.env.scene.num_slots, st.env.scene)
-        st.params["params"], notes = load_policy_params(st.ckpt, policy)
-        st.notes.extend(notes)
+        if st.ckpt is None:
+            st.params["params"] = policy.init_params(jax.random.PRNGKey(0))
+            st.notes.append("no checkpoint: freshly initialised weights (every module output is forced)")
+        else:
+            st.params["params"], notes = load_policy_params(st.ckpt, policy)
+            st.notes.extend(notes)
     return st.params["params"]
 
 

@@ -24,7 +24,8 @@ from sim_mjx import streams
 
 T, H, S, N = 20, 8, 4, streams.MAX_INSTR
 MC = dataclasses.replace(MODEL_PRESETS["tiny"], action_horizon=H)
-PC = dataclasses.replace(POLICY_PRESETS["tiny"], executor="flow")
+# event-only wakes here (the echo and idle re-asks have their own tests)
+PC = dataclasses.replace(POLICY_PRESETS["tiny"], executor="flow", echo_wake=False, withhold_ticks=0)
 SPEC = SS.StreamSpec(num_slots=S, instr_len=PC.instr_len)
 IDS, MASK = SS.instruction_arrays(SPEC)
 FG, GUARD, RECALL = range(3)   # rows of SS.TEXTS
@@ -124,6 +125,24 @@ def test_backbone_silent_while_gate_silent_and_queues_busy(policy, params):
     # the queues played their chunks: H distinct targets, then the next chunk
     assert np.unique(np.asarray(actions[:H, 0])).size == H
     assert int(ps.backbone_calls) == calls[-1]
+
+
+def test_events_are_asked_again_next_tick_and_idle_arms_every_withhold_ticks(params):
+    """An instruction wakes the backbone on its tick and the next (echo); an arm the backbone left
+    without a task re-asks after `withhold_ticks` ticks (its "chunk" of holding ran out) while an
+    instruction is spoken; with nothing spoken, or both off, neither happens."""
+    pol = Policy(dataclasses.replace(PC, withhold_ticks=6, echo_wake=True), MC, S)
+    ps0 = pol.init_state(jax.random.PRNGKey(1), np.zeros(14))
+    withhold = np.full((T, 2), WITHHOLD)
+    _, (_, info) = scan_run(pol, params, ps0, sequence(*spoken_from({FG: 0}), mode=withhold))
+    assert np.flatnonzero(np.asarray(info["backbone_called"])).tolist() == [0, 1, 7, 13, 19]
+    assert np.flatnonzero(np.asarray(info["wake_echo"])).tolist() == [1]    # the instruction, once more
+    assert np.flatnonzero(np.asarray(info["wake_idle"])).tolist() == [7, 13, 19]
+    _, (_, info) = scan_run(pol, params, ps0, sequence(mode=withhold))
+    assert not np.asarray(info["backbone_called"]).any()
+    off = Policy(PC, MC, S)
+    _, (_, info) = scan_run(off, params, ps0, sequence(*spoken_from({FG: 0}), mode=withhold))
+    assert np.flatnonzero(np.asarray(info["backbone_called"])).tolist() == [0]
 
 
 def test_gate_rising_edge_wakes_once(policy, params):
