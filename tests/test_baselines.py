@@ -102,11 +102,11 @@ def test_naive_controller_begins_on_the_newest_unhandled_object():
                                 slot_uid=jnp.array([2, -1, 5, 0]))
     prog = streams.StreamProgram(*[jnp.zeros((3,), jnp.int32) for _ in streams.StreamProgram._fields])
     prog = prog._replace(in_tick=jnp.array([0, 4, -1]), in_dest=jnp.array([1, 2, 0]))
-    st2, t = ctrl.decide(st, obs, prog)
+    st2, t = ctrl.decide(None, st, obs, prog)
     assert np.asarray(t.mode).tolist() == [1, 1] and np.asarray(t.slot).tolist() == [2, 2]
     assert np.asarray(t.dest).tolist() == [2, 2]               # the newest spoken instruction's destination
     assert np.asarray(st2.handled).tolist() == [False, False, True, False]
-    _, t3 = ctrl.decide(st2._replace(fired=jnp.asarray(False)), obs, prog)
+    _, t3 = ctrl.decide(None, st2._replace(fired=jnp.asarray(False)), obs, prog)
     assert np.asarray(t3.mode).tolist() == [0, 0]              # nothing fired, nothing new: continue
 
 
@@ -128,3 +128,35 @@ def test_policy_agent_runs_closed_loop_and_reports_claims():
     logs, stats = online.evaluate(env, agent, online.composer_for(env, 1300), EvalConfig(episodes_per_family=1),
                                   ticks=4, batch=1, families=("B",))
     assert logs[0].T == 4 and logs[0].claims == () and stats["nan_resets"] == 0
+
+
+@pytest.mark.slow
+def test_oracle_decisions_through_the_policy_follow_the_oracle():
+    """With every module forced by the shadow oracle, the policy's arms take the same tasks on the
+    same ticks as the Oracle row itself (family A: the foreground begins a tick after the
+    instruction, on the echo wake, and the guard a tick after its object appears)."""
+    import dataclasses
+
+    import jax
+
+    from arms_jax.config import preset
+    from arms_jax.policy import Policy
+    from eval import online
+    from sim_mjx.config import SimConfig
+    from sim_mjx.env import DualArmEnv
+    rc = preset("tiny")
+    env = DualArmEnv(SimConfig(num_slots=8, camera=True))
+    comp = online.composer_for(env, 1300)
+    pol = Policy(rc.policy, rc.model, env.scene.num_slots, env.scene)
+    agent = B.make_agent(B.ORACLE_DECISIONS, Policy, rc.policy, rc.model, pol.init_params(jax.random.PRNGKey(0)),
+                         env.scene)
+    agent = dataclasses.replace(agent, record=("arm_slot", "backbone_called"))
+    fam = online.FAMILY_INDEX["A"]
+    programs, keys = online.compose_episodes(comp, 0, [fam], [0])
+    T = 120
+    run = online.rollout(env, agent, programs, keys, T)
+    ref = online.rollout(env, online.oracle_agent(), programs, keys, T)
+    got, want = run.records["arm_slot"][0], ref.records["arm_slot"][0]
+    assert (want >= 0).any(axis=0).all()                        # both arms took a task within T ticks
+    np.testing.assert_array_equal(got, want)
+    assert int(run.records["backbone_called"][0].sum()) < T // 4   # on events, not every tick
