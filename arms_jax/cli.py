@@ -47,6 +47,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _take_common_options(args: argparse.Namespace, rest: list[str]) -> list[str]:
+    """--preset / --config given after a command's action (`arms data build --config F`), where
+    argparse leaves them unparsed: read them into `args` as if given before it."""
+    out, i = [], 0
+    while i < len(rest):
+        a = rest[i]
+        name, eq, val = a.partition("=")
+        if name in ("--preset", "--config"):
+            if not eq:
+                if i + 1 >= len(rest):
+                    args._parser.error(f"argument {name}: expected one argument")
+                val, i = rest[i + 1], i + 1
+            setattr(args, name[2:], val)
+        else:
+            out.append(a)
+        i += 1
+    return out
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Entry point of the `arms` console script; returns the exit code."""
     parser = build_parser()
@@ -55,6 +74,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         parser.print_help()
         return 2
     sub: argparse.ArgumentParser = args._parser
+    rest = _take_common_options(args, list(rest))
     from arms_jax import config
     try:
         overrides = config.parse_override_args(list(rest))

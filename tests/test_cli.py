@@ -38,6 +38,8 @@ def test_info_json(capsys):
     (["info", "--train.lr", "x"], "train.lr: expected a float"),
     (["info", "--preset", "huge"], "preset: expected one of tiny, small, base, pi05"),
     (["nosuchcommand"], "invalid choice"),
+    (["data", "inspect", "somewhere", "--preset", "huge"], "preset: expected one of"),   # after the action
+    (["data", "inspect", "somewhere", "--config"], "argument --config: expected one argument"),
 ])
 def test_bad_flags_exit_2_with_message(capsys, argv, needle):
     with pytest.raises(SystemExit) as e:
