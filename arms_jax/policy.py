@@ -69,6 +69,7 @@ class PolicyState:
     arm_mode (last decided mode), arm_hold (withheld), forced_hold (stopped by a hard interrupt),
     ran_out (its work ended last tick), idle_ticks (ticks without a task since the backbone last
     ran), cmd_id (skills issued). echo bool[]: a gate or instruction woke the backbone last tick.
+    idle_asks i32[]: backbone calls in a row that only the idle re-ask caused.
     queue f32[2,H,7], queue_idx i32[2]
     (flow executor). expert: sim_mjx.expert.ExpertState (skill executor; None for flow).
     recall_slot i32[] instruction slot of the newest recall (-1), recall_served bool[], recall_uid i32[]
@@ -88,6 +89,7 @@ class PolicyState:
     ran_out: jax.Array
     idle_ticks: jax.Array
     echo: jax.Array
+    idle_asks: jax.Array
     cmd_id: jax.Array
     queue: jax.Array
     queue_idx: jax.Array
@@ -178,7 +180,7 @@ class Policy:
             gate_on=jnp.zeros((NUM_INSTR,), bool), collision=jnp.zeros((), bool),
             arm_open=z2(False, bool), arm_slot=z2(-1), arm_uid=z2(-1), arm_dest=z2(-1), arm_mode=z2(WITHHOLD),
             arm_hold=z2(False, bool), forced_hold=z2(False, bool), ran_out=z2(False, bool), idle_ticks=z2(0),
-            echo=jnp.zeros((), bool), cmd_id=z2(0),
+            echo=jnp.zeros((), bool), idle_asks=jnp.int32(0), cmd_id=z2(0),
             queue=jnp.broadcast_to(_arm_cols(home14)[:, None], (NUM_ARMS, mc.action_horizon, 7)),
             queue_idx=z2(mc.action_horizon),
             expert=expert.expert_init(self.scene, home14) if pc.executor == "skill" else None,
@@ -251,7 +253,7 @@ class Policy:
         wake = {"gate": fire.any(), "instr": (obs.instr_new & obs.instr_spoken).any(),
                 "queue": (ps.ran_out | finished).any() & obs.instr_spoken.any(),
                 "idle": ((~ps.arm_open & (ps.idle_ticks >= pc.withhold_ticks)).any() & obs.instr_spoken.any()
-                         & (pc.withhold_ticks > 0)),
+                         & (pc.withhold_ticks > 0) & (ps.idle_asks < pc.withhold_retries)),
                 # what a new object or instruction makes possible is known a tick later (the camera
                 # frame shows an object placed at tick t from t + 1 on, and its pose settles then):
                 # a decision made on the event is asked once more on the next tick
@@ -316,8 +318,11 @@ class Policy:
             mode, slot, dest = (jnp.where(t.use_decision, a, b) for a, b in ((t.mode, mode), (t.slot, slot),
                                                                               (t.dest, dest)))
         ps = self._latch(ps, obs, mode, slot, dest, mode_logits, chunk)
+        w = p["wake_reasons"]
+        only_idle = w["idle"] & ~jnp.any(jnp.stack([v for k, v in w.items() if k != "idle"]))
         return dataclasses.replace(ps, key=key, backbone_calls=ps.backbone_calls + 1,
                                    idle_ticks=jnp.zeros_like(ps.idle_ticks),
+                                   idle_asks=jnp.where(only_idle, ps.idle_asks + 1, 0).astype(jnp.int32),
                                    decision={"mode": mode_logits, "slot": dl["slot"], "dest": dl["dest"]})
 
     def _latch(self, ps: PolicyState, obs: PolicyObs, mode, slot, dest, mode_logits, chunk) -> PolicyState:

@@ -34,6 +34,9 @@ class PolicyConfig:
       again after this many ticks while any instruction is spoken, as an acting arm does
       when its chunk runs out (0 = only on events; the oracle begins a task the moment it
       is feasible, which need not be a tick the policy woke on).
+    withhold_retries: at most this many such re-asks in a row; the next event-driven call
+      (gate, instruction, a chunk or task that ends, collision) renews them, so a stream
+      where nothing happens costs a bounded number of backbone calls.
     echo_wake: the backbone runs again on the tick after a gate fires or an instruction
       arrives: what the event makes possible is observable only then (the frame of an
       object placed at tick t is rendered after t's physics step).
@@ -51,6 +54,7 @@ class PolicyConfig:
     executor: str = one_of("skill", ("skill", "flow"))
     backbone_stride: int = ranged(0, lo=0)
     withhold_ticks: int = ranged(25, lo=0)
+    withhold_retries: int = ranged(4, lo=0)
     echo_wake: bool = True
     gate_threshold: float = ranged(0.5, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
     instr_len: int = ranged(64, lo=8)

@@ -73,7 +73,8 @@ def ref_adamw(params, grads_seq, cfg, decays: set[str], frozen: set[str]):
             vhat = nu[n] / (1 - cfg.b2 ** t)
             wd = cfg.weight_decay if n in decays else 0.0
             p[n] = p[n] - lr * (mhat / (np.sqrt(vhat) + cfg.eps) + wd * p[n])
-            ema[n] = cfg.ema_decay * ema[n] + (1 - cfg.ema_decay) * p[n]
+            d = min(cfg.ema_decay, (1 + t) / (10 + t))        # the warm-up (train.optim.ema_decay_at)
+            ema[n] = d * ema[n] + (1 - d) * p[n]
         stats.append((lr, norm, clipped))
     return p, mu, nu, ema, stats
 
@@ -253,3 +254,13 @@ def test_state_owns_its_buffers_so_params_and_state_can_be_donated():
     for _ in range(4):
         params, state, st = update(grads, state, params)
     assert int(state.step) == 2 and bool(st["applied"])
+
+
+def test_ema_decay_warms_up_then_holds():
+    from train.optim import ema_decay_at
+    t = jnp.array([1.0, 10.0, 100.0, 9991.0, 1e6])
+    want = np.minimum(0.999, (1 + np.asarray(t)) / (10 + np.asarray(t)))
+    np.testing.assert_allclose(np.asarray(ema_decay_at(0.999, t)), want, rtol=1e-6)
+    assert float(ema_decay_at(0.999, jnp.float32(1))) == pytest.approx(2 / 11)
+    assert float(ema_decay_at(0.999, jnp.float32(1e6))) == pytest.approx(0.999)
+    assert float(ema_decay_at(0.5, jnp.float32(100))) == 0.5

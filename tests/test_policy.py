@@ -140,6 +140,11 @@ def test_events_are_asked_again_next_tick_and_idle_arms_every_withhold_ticks(par
     assert np.flatnonzero(np.asarray(info["wake_idle"])).tolist() == [7, 13, 19]
     _, (_, info) = scan_run(pol, params, ps0, sequence(mode=withhold))
     assert not np.asarray(info["backbone_called"]).any()
+    # re-asks are bounded: after withhold_retries of them only an event wakes the backbone again
+    few = Policy(dataclasses.replace(PC, withhold_ticks=3, withhold_retries=2, echo_wake=True), MC, S)
+    _, (_, info) = scan_run(few, params, few.init_state(jax.random.PRNGKey(1), np.zeros(14)),
+                            sequence(*spoken_from({FG: 0}), mode=withhold))
+    assert np.flatnonzero(np.asarray(info["backbone_called"])).tolist() == [0, 1, 4, 7]
     off = Policy(PC, MC, S)
     _, (_, info) = scan_run(off, params, ps0, sequence(*spoken_from({FG: 0}), mode=withhold))
     assert np.flatnonzero(np.asarray(info["backbone_called"])).tolist() == [0]

@@ -161,7 +161,8 @@ def arms():
     from arms_jax import config
     from arms_jax.policy import Policy
     cfg = config.preset("tiny")
-    pc = dataclasses.replace(cfg.policy, executor="flow")
+    # event-only wakes: these tests are about the runtime's two rates, not the idle re-asks
+    pc = dataclasses.replace(cfg.policy, executor="flow", withhold_ticks=0)
     policy = Policy(pc, cfg.model, 4)
     params = policy.init_params(jax.random.key(0))
     ps = policy.init_state(jax.random.key(1), jnp.zeros((14,)))
@@ -194,7 +195,8 @@ def test_arms_backbone_runs_only_on_events(arms):
 
 
 def test_arms_silent_stream_never_calls_backbone(arms):
-    """No instruction new, no guard firing, no work: a thousand-tick-free-run costs zero backbone calls."""
+    """No instruction new, no guard firing, no work: a free run costs zero backbone calls (event-only
+    wakes; the bounded idle re-asks are tests/test_policy.py's)."""
     import dataclasses
     spec = arms["spec"]
     src = rs.SyntheticSource(spec, trigger_every=10 ** 6, trigger_offset=10 ** 5)

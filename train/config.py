@@ -66,7 +66,8 @@ class TrainConfig:
     weight_decay: float = ranged(1e-4, lo=0.0)
     # Global-norm gradient clipping; 0 disables it.
     clip_norm: float = ranged(1.0, lo=0.0)
-    # Parameter EMA decay; 0 disables it (no EMA copy is kept).
+    # Parameter EMA decay; 0 disables it (no EMA copy is kept). Warmed up: update t uses
+    # min(ema_decay, (1 + t) / (10 + t)) (train.optim.ema_decay_at).
     ema_decay: float = ranged(0.0, lo=0.0, hi=1.0, hi_open=True)
     grad_accum: int = ranged(1, lo=1)
     # Parameter-path globs (fnmatch, '/'-joined key paths) left untouched by the optimizer.

@@ -212,6 +212,7 @@ class Optimizer:
         scale = jnp.where(clipped, c.clip_norm / norm, 1.0)
         bc1 = 1.0 - c.b1 ** t
         bc2 = 1.0 - c.b2 ** t
+        ema_decay = ema_decay_at(c.ema_decay, t)
 
         mu_l = treedef.flatten_up_to(state.mu)
         nu_l = treedef.flatten_up_to(state.nu)
@@ -231,7 +232,7 @@ class Optimizer:
             p_out = (p32 - lr * step_dir).astype(p.dtype)
             new_p.append(p_out), new_mu.append(m), new_nu.append(v)
             new_ema.append(None if e is None else
-                           (c.ema_decay * e + (1.0 - c.ema_decay) * p_out).astype(e.dtype))
+                           (ema_decay * e + (1.0 - ema_decay) * p_out).astype(e.dtype))
         new_state = OptState(
             step=state.step + 1, micro=jnp.zeros((), jnp.int32),
             mu=treedef.unflatten(new_mu), nu=treedef.unflatten(new_nu),
@@ -245,6 +246,16 @@ def make_optimizer(cfg: TrainConfig) -> Optimizer:
     """The project's optimizer for a `train` config section (validated first: errors name the field)."""
     check_section(cfg, "train")
     return Optimizer(cfg)
+
+
+def ema_decay_at(decay: float, t: jax.Array) -> jax.Array:
+    """The EMA decay of update t (1-based): min(decay, (1 + t) / (10 + t)).
+
+    A constant 0.999 keeps most of the initialisation for thousands of steps (55 % after
+    600), so a short run's EMA (its validation weights) would be far behind its params;
+    the warm-up follows the usual num_updates rule and equals `decay` from t = 9991 on
+    (for 0.999)."""
+    return jnp.minimum(decay, (1.0 + t) / (10.0 + t))
 
 
 def ema_params(state: OptState, params: Any) -> Any:
