@@ -11,3 +11,15 @@ os.environ.setdefault("ARMS_JAX_CACHE", os.path.join(tempfile.gettempdir(), "arm
 from arms_jax.plumbing import compile_cache  # noqa: E402
 
 compile_cache.enable()
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Drop each module's in-memory jit caches when it ends (the persistent cache keeps them on
+    disk): the whole suite in one process otherwise holds every program it ever compiled."""
+    yield
+    import jax
+    jax.clear_caches()
