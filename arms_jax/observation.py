@@ -16,7 +16,7 @@ it from the env, on a robot its drivers would fill the same fields:
                          language front end parses it (active only for spoken recall kinds)
     done_valid bool[2], done_uid / done_class / done_dest i32[2]: the robot's own completions
                          this tick (arm a released what it held into receptacle done_dest)
-    world                (mjx.Model, mjx.Data) for the skill executor's object-pose reads, or None
+    world                (mjx.Model, mjx.Data, rest heights f32[S]) for the skill executor's object-pose reads, or None
     teacher              `Teacher` (forced module outputs) or None
 
 N = streams.MAX_INSTR. Completion events come from world facts (what each
@@ -157,7 +157,7 @@ def track_completions(env, state, tracker: CompletionTracker) -> tuple[Completio
     """
     scene, data, info = env.scene, state.pipeline_state, state.info
     present = info["slot_present"]
-    rest_h = jnp.asarray(objects.class_table()["rest_half_height"])[info["slot_class"]]
+    rest_h = objects.rest_heights(info["slot_class"])
     proprio = env.proprio(data)
     held = facts.held_by(scene, data, present, rest_h, jnp.stack([proprio[6], proprio[13]]))
     contain = facts.containment(scene, data, present, rest_h)
@@ -179,7 +179,7 @@ def observe(env, state, program: streams.StreamProgram, instr_ids: jax.Array, in
     """The `PolicyObs` of one env at the state's tick (call after `streams.stage`).
 
     instr_ids/instr_mask [N, L] from `instruction_table`; done: this tick's completions
-    (`track_completions`); with_world: attach (mjx model, data) for the skill executor.
+    (`track_completions`); with_world: attach (mjx model, data, rest heights f32[S]) for the skill executor.
     """
     if "rgb" not in state.obs:
         raise ConfigError("sim.camera: expected True (the policy watches the head camera), got False")
@@ -189,7 +189,8 @@ def observe(env, state, program: streams.StreamProgram, instr_ids: jax.Array, in
     instr_mask = jnp.asarray(instr_mask, bool) & spoken[:, None]
     q = parse_queries(program)
     q = dataclasses.replace(q, active=q.active & spoken)
-    world = (env.model_for(state.info), state.pipeline_state) if with_world else None
+    world = ((env.model_for(state.info), state.pipeline_state, objects.rest_heights(state.info["slot_class"]))
+             if with_world else None)
     return PolicyObs(
         rgb=state.obs["rgb"], seg=state.info["obj_id"], proprio=state.obs["proprio"], t=t,
         slot_uid=jnp.where(state.info["slot_present"], state.info["slot_uid"], -1),

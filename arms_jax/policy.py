@@ -369,9 +369,10 @@ class Policy:
         else:
             if obs.world is None:
                 raise ConfigError("policy.executor: 'skill' needs obs.world (observe(..., with_world=True))")
-            model, data = obs.world
+            model, data, rest_h = obs.world
             dest, slot = jnp.maximum(ps.arm_dest, 0), jnp.maximum(ps.arm_slot, 0)
-            contain = facts.containment(self.scene, data, obs.slot_uid >= 0)
+            # the oracle's containment rule (rest heights), so drops alternate halves as its demos do
+            contain = facts.containment(self.scene, data, obs.slot_uid >= 0, rest_h)
             drops = [oracle.drop_targets(self.scene, a, slot[a], dest[a], contain) for a in range(NUM_ARMS)]
             cmds = expert.stack_commands(*(expert.command(
                 slot[a], drops[a][0], cmd_id=ps.cmd_id[a], active=ps.arm_open[a], verb=dest[a],

@@ -74,7 +74,7 @@ def _tick_fn(env, policy: Policy, program, instr_ids, instr_mask, batched: bool)
         d1, info = state.pipeline_state, state.info
         model = env.model_for(info)
         present = info["slot_present"]
-        rest_h = jnp.asarray(objects.class_table()["rest_half_height"])[info["slot_class"]]
+        rest_h = objects.rest_heights(info["slot_class"])
         proprio = state.obs["proprio"]
         min_dist = contacts.arm_distance(scene, model, d1)
         collide = (contacts.plan_distance(scene, model, d1, executed_plan, scene.cfg)[1] if skill

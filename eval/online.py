@@ -61,7 +61,7 @@ def world_facts(env, state, prev_pinch: jax.Array, primitive: jax.Array) -> tupl
     (`prev_pinch` = UNKNOWN_PINCH on the first tick, as sim_mjx.oracle does)."""
     scene, data, info = env.scene, state.pipeline_state, state.info
     present = info["slot_present"]
-    rest_h = jnp.asarray(objects.class_table()["rest_half_height"])[info["slot_class"]]
+    rest_h = objects.rest_heights(info["slot_class"])
     proprio = state.obs["proprio"]
     f = Facts(slot_obj=jnp.where(present, info["slot_uid"], -1),
               containment=facts.containment(scene, data, present, rest_h),

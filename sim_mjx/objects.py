@@ -19,6 +19,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import trimesh
 
@@ -168,3 +170,8 @@ def class_table() -> dict[str, np.ndarray]:
         "rest_half_height": np.array([c.rest_half_height for c in CLASSES], np.float32),
         "rest_quat": np.array([c.rest_quat for c in CLASSES], np.float32),
     }
+
+
+def rest_heights(slot_class) -> jax.Array:
+    """f32[S]: resting centre height above the table of each slot's class (slot_class i32[S])."""
+    return jnp.asarray(class_table()["rest_half_height"])[slot_class]

@@ -273,8 +273,9 @@ def test_skill_shards_index_validate_and_say_what_they_are(shard_dir):
     assert ds.validate(d).ok
     index = ds.load_index(d)
     fams = {e["id"]: e["family"] for e in index["streams"]}
+    kinds = {e["id"]: e["kind"] for e in index["streams"]}
     for i, name in enumerate(sd.SKILLS):
-        assert fams[build.skill_id(i)] == build.SKILL_PREFIX + name
+        assert fams[build.skill_id(i)] == build.SKILL_PREFIX + name and kinds[build.skill_id(i)] == "skill"
         back = mcap_io.read_stream(ds.shard_path(d, build.skill_id(i)))
         assert back.meta["kind"] == "skill" and back.meta["skill"] == name
         assert set(back.labels) == set(build.LABELS)
@@ -283,7 +284,7 @@ def test_skill_shards_index_validate_and_say_what_they_are(shard_dir):
         assert set(back.meta["outcome"]) >= {"success", "placed", "by_arm", "untouched"}
         (ins,) = back.instructions
         assert ins["text"] == sd.render(_row(demos, i), "train") and ins["skill"] == name
-    assert fams[build.stream_id(0)] == "A"
+    assert fams[build.stream_id(0)] == "A" and kinds[build.stream_id(0)] == "stream"
     summary = build.skill_summary(d)
     assert list(summary) == list(sd.SKILLS) and all(r["demos"] == 1 and r["ticks"] == 30 for r in summary.values())
 

@@ -56,7 +56,7 @@ def stream_key(seed: int, i: int) -> jax.Array:
     return jax.random.fold_in(jax.random.key(seed), i)
 
 
-SKILL_PREFIX = "skill:"    # family of a skill demo's shard: SKILL_PREFIX + skill name
+SKILL_PREFIX = ds.SKILL_PREFIX
 _SKILL_SALT = 0x7FFFFFFF   # folds skill keys apart from stream keys (no stream has this number)
 
 
@@ -314,7 +314,7 @@ def skill_summary(dataset_dir: str | Path) -> dict[str, Any]:
     d = Path(dataset_dir)
     out: dict[str, dict[str, Any]] = {}
     for e in ds.load_index(d)["streams"]:
-        if not str(e["family"]).startswith(SKILL_PREFIX):
+        if ds.shard_kind(e["family"]) != "skill":
             continue
         name = e["family"][len(SKILL_PREFIX):]
         row = out.setdefault(name, {"demos": 0, "train": 0, "val": 0, "ticks": 0, "success": 0})

@@ -27,6 +27,7 @@ from train import mcap_io
 INDEX_NAME = "index.json"
 STREAMS_DIR = "streams"
 INDEX_FORMAT = "arms-dataset/1"
+SKILL_PREFIX = "skill:"    # family of a skill demo's shard: SKILL_PREFIX + skill name
 PathLike = Union[str, Path]
 
 
@@ -58,6 +59,11 @@ def assign_splits(stream_ids: Iterable[str], *, seed: int = 0, val_fraction: flo
 
 # ---------------------------------------------------------------- index
 
+def shard_kind(family: str) -> str:
+    """'skill' for a skill demo's shard (family `skill:<name>`), else 'stream'."""
+    return "skill" if str(family).startswith(SKILL_PREFIX) else "stream"
+
+
 def _entry(dataset_dir: Path, path: Path) -> dict[str, Any]:
     md = mcap_io.read_metadata(path)
     hdr = md["arms.stream"]
@@ -69,7 +75,8 @@ def _entry(dataset_dir: Path, path: Path) -> dict[str, Any]:
     if path.stem != hdr["stream_id"]:
         raise DataError(f"{path}: file name must be the stream id {hdr['stream_id']!r}.mcap")
     return {"id": hdr["stream_id"], "file": path.relative_to(dataset_dir).as_posix(),
-            "ticks": int(hdr["ticks"]), "family": hdr["family"], "seed": int(hdr["seed"]),
+            "ticks": int(hdr["ticks"]), "family": hdr["family"], "kind": shard_kind(hdr["family"]),
+            "seed": int(hdr["seed"]),
             "height": int(hdr["height"]), "width": int(hdr["width"]), "has_depth": hdr["has_depth"] == "true",
             "has_seg": hdr.get("has_seg") == "true",
             "code_version": hdr["code_version"], "bytes": path.stat().st_size,
