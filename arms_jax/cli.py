@@ -14,7 +14,7 @@ from typing import Optional, Sequence
 from arms_jax.plumbing.errors import ArmsError, ConfigError, did_you_mean
 
 _EPILOG = """config:
-  every command takes --preset {tiny,small,base,pi05}, --config FILE (YAML/JSON)
+  every command takes --preset {tiny,compact,small,base,pi05}, --config FILE (YAML/JSON)
   and overrides of any field as --section.field VALUE, e.g. --train.lr 3e-4
   (sections: model, sim, stream, data, train, eval, policy)
 """

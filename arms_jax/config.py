@@ -48,7 +48,7 @@ _SECTION_PRESETS: dict[str, Mapping[str, Any]] = {
     "model": _MODEL, "sim": _SIM, "stream": _STREAM, "data": _DATA,
     "train": _TRAIN, "eval": _EVAL, "policy": _POLICY,
 }
-PRESET_NAMES: tuple[str, ...] = ("tiny", "small", "base", "pi05")
+PRESET_NAMES: tuple[str, ...] = ("tiny", "compact", "small", "base", "pi05")
 SECTIONS: tuple[str, ...] = tuple(_SECTION_PRESETS)
 
 

@@ -73,6 +73,7 @@ class PolicyConfig:
 PRESETS: dict[str, PolicyConfig] = {
     "tiny": PolicyConfig(memory_capacity=8, memory_sentence_items=2, memory_sentence_len=96),
     "small": PolicyConfig(),
+    "compact": PolicyConfig(),
     "base": PolicyConfig(memory_capacity=32),
     "pi05": PolicyConfig(memory_capacity=32),
 }

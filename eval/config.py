@@ -48,6 +48,7 @@ class EvalConfig:
 PRESETS: dict[str, EvalConfig] = {
     "tiny": EvalConfig(episodes_per_family=4),
     "small": EvalConfig(),
+    "compact": EvalConfig(),
     "base": EvalConfig(),
     "pi05": EvalConfig(),
 }

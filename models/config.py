@@ -119,6 +119,15 @@ PRESETS: dict[str, ModelConfig] = {
         width=512, depth=8, mlp_dim=2048, num_heads=8, num_kv_heads=1, head_dim=64, vocab_size=512,
         expert_width=256, expert_mlp_dim=1024,
         action_horizon=16, action_pad_dim=16, head_width=128, head_heads=4, dtype="bfloat16"),
+    # `small`'s shapes at 2.3M parameters: its full training state (fp32 params, AdamW moments,
+    # EMA; 37 MB) travels with a GPU command beside the simulator's wheels, so a run can resume
+    # on another machine.
+    "compact": ModelConfig(
+        name="compact", image_size=64, patch_size=8, num_cameras=2,
+        vit_width=128, vit_depth=3, vit_mlp_dim=512, vit_heads=4,
+        width=128, depth=4, mlp_dim=512, num_heads=4, num_kv_heads=1, head_dim=32, vocab_size=512,
+        expert_width=64, expert_mlp_dim=256,
+        action_horizon=16, action_pad_dim=16, head_width=96, head_heads=4, dtype="bfloat16"),
     # ~300M parameters: a ViT-B/16-sized tower at 224 and a 1024-wide backbone.
     "base": ModelConfig(
         name="base", image_size=224, patch_size=16, num_cameras=3,

@@ -75,6 +75,7 @@ PRESETS: dict[str, SimConfig] = {
     "tiny": SimConfig(num_envs=4),
     # The stream families need 8 object slots (two of each kind); `tiny` keeps 4 for fast unit tests.
     "small": SimConfig(num_envs=256, num_slots=8),
+    "compact": SimConfig(num_envs=256, num_slots=8),
     "base": SimConfig(num_envs=1024, num_slots=8),
     "pi05": SimConfig(num_envs=1024, num_slots=8),
 }
@@ -82,6 +83,7 @@ PRESETS: dict[str, SimConfig] = {
 STREAM_PRESETS: dict[str, StreamConfig] = {
     "tiny": StreamConfig(),
     "small": StreamConfig(),
+    "compact": StreamConfig(),
     "base": StreamConfig(),
     "pi05": StreamConfig(),
 }

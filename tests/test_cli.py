@@ -28,7 +28,7 @@ def test_info_json(capsys):
     info = json.loads(capsys.readouterr().out)
     assert set(info["versions"]) >= {"jax", "mujoco", "mujoco-mjx", "brax"}
     assert info["mjx_impls"]["jax"] == "yes" and "warp" in info["mjx_impls"]
-    assert info["presets"] == ["tiny", "small", "base", "pi05"]
+    assert info["presets"] == ["tiny", "compact", "small", "base", "pi05"]
     assert info["devices"] and info["devices"][0].startswith("cpu")
 
 
@@ -36,7 +36,7 @@ def test_info_json(capsys):
     (["info", "--modle", "tiny"], "did you mean '--model'"),
     (["info", "--train.lrr", "1"], "did you mean 'lr'"),
     (["info", "--train.lr", "x"], "train.lr: expected a float"),
-    (["info", "--preset", "huge"], "preset: expected one of tiny, small, base, pi05"),
+    (["info", "--preset", "huge"], "preset: expected one of tiny, compact, small, base, pi05"),
     (["nosuchcommand"], "invalid choice"),
     (["data", "inspect", "somewhere", "--preset", "huge"], "preset: expected one of"),   # after the action
     (["data", "inspect", "somewhere", "--config"], "argument --config: expected one argument"),
@@ -51,7 +51,7 @@ def test_bad_flags_exit_2_with_message(capsys, argv, needle):
 def test_console_script_and_module_entry_agree():
     out = subprocess.run([sys.executable, "-m", "arms_jax", "info", "--json"],
                          capture_output=True, text=True, check=True).stdout
-    assert json.loads(out)["presets"] == ["tiny", "small", "base", "pi05"]
+    assert json.loads(out)["presets"] == ["tiny", "compact", "small", "base", "pi05"]
     bad = subprocess.run([sys.executable, "-m", "arms_jax", "info", "--bogus"], capture_output=True, text=True)
     assert bad.returncode == 2 and "unrecognized argument '--bogus'" in bad.stderr
 

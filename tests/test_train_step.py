@@ -132,3 +132,21 @@ def test_fsdp_rule_shards_big_arrays_on_their_largest_divisible_axis():
     assert step_lib.fsdp_spec((1024, 2048), 4, 1) == P()                  # no fsdp axis
     assert step_lib.fsdp_spec((3, 1024, 1024), 4, 3) == P("fsdp")        # only axis 0 divides by 3
     assert step_lib.fsdp_spec((big,), 1, 4, min_bytes=big) == P("fsdp")
+
+
+def test_compact_training_state_travels_beside_the_wheels():
+    """`compact` exists so a run's whole state (fp32 params, AdamW moments, EMA) fits one GPU command's
+    64 MiB carry beside the simulator's wheels (24 MiB without Warp): under 40 MB, from shapes only."""
+    from arms_jax import config as config_lib
+    from arms_jax.policy import Policy
+    import dataclasses
+    cfg = config_lib.preset("compact")
+    pol = Policy(dataclasses.replace(cfg.policy, executor="flow"), cfg.model, cfg.sim.num_slots)
+    q = np.zeros(14, np.float32)
+
+    def fresh():
+        p = {**pol.init_params(jax.random.PRNGKey(0)), "action_q01": q, "action_q99": q + 1}
+        return step_lib.init_state(p, step_lib.make_optimizer(cfg.train))
+    nbytes = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(jax.eval_shape(fresh)))
+    n_params = sum(x.size for x in jax.tree.leaves(jax.eval_shape(lambda: pol.init_params(jax.random.PRNGKey(0)))))
+    assert 15 * n_params < nbytes < 40e6, (n_params, nbytes)

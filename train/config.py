@@ -126,6 +126,8 @@ PRESETS: dict[str, TrainConfig] = {
                         checkpoint_every=100, weight_decay=1e-4, eval_every=50, eval_batches=2),
     "small": TrainConfig(steps=5000, batch_size=64, lr=3e-4, warmup_steps=200,
                          checkpoint_every=1000, ema_decay=0.999),
+    "compact": TrainConfig(steps=5000, batch_size=64, lr=3e-4, warmup_steps=200,
+                           checkpoint_every=1000, ema_decay=0.999),
     "base": TrainConfig(steps=20000, batch_size=128, lr=1e-4, warmup_steps=1000,
                         checkpoint_every=2000, ema_decay=0.999),
     # openpi's pi0.5 recipe: AdamW b2 0.95, clip 1.0, 1k warmup, cosine to lr/10, EMA 0.99.
@@ -136,6 +138,7 @@ PRESETS: dict[str, TrainConfig] = {
 DATA_PRESETS: dict[str, DataConfig] = {
     "tiny": DataConfig(streams=8, horizon=10, shuffle_buffer=256, resident_streams=4, workers=1),
     "small": DataConfig(streams=200, decision_fraction=0.25),
+    "compact": DataConfig(streams=200, decision_fraction=0.25),
     "base": DataConfig(streams=1000, decision_fraction=0.25),
     "pi05": DataConfig(streams=1000, decision_fraction=0.25),
 }

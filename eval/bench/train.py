@@ -31,7 +31,7 @@ PEAK_TFLOPS = {"H100": 989.4, "H200": 989.4, "A100": 312.0}
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--presets", default="tiny",
-                   help="comma list of presets (tiny, small, base, pi05), each optionally NAME:BATCH")
+                   help="comma list of presets (tiny, compact, small, base, pi05), each optionally NAME:BATCH")
     p.add_argument("--batch-size", type=int, default=None, help="samples per step (default: the train preset's)")
     p.add_argument("--steps", type=int, default=10, help="timed steps")
     p.add_argument("--repeats", type=int, default=3, help="timed repeats (the best is reported)")
