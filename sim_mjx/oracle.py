@@ -360,7 +360,7 @@ class TickRecord(NamedTuple):
     """
     action: jax.Array          # f32[14]
     proprio: jax.Array         # f32[14]
-    trigger: jax.Array         # bool[N] gate target per instruction slot
+    trigger: jax.Array         # bool[N] gate target per instruction slot (on from the first frame showing the object)
     primitive: jax.Array       # i32[2]
     collision: jax.Array       # bool   predicted along the intended motion
     min_dist: jax.Array        # f32    arm-arm distance now
@@ -455,8 +455,10 @@ def tick(env, cfg: OracleConfig, state, os: OracleState, program: streams.Stream
 
     # labels and facts of this tick
     guard_rows = jnp.arange(streams.MAX_EVENTS)
+    # the trigger is what this tick's frame can show: it was rendered after the last tick's physics,
+    # so an object staged at tick t first appears in the frame of t + 1
     open_guard = (os.task_valid[:streams.MAX_EVENTS] & (os.task_kind[:streams.MAX_EVENTS] == streams.GUARD)
-                  & (os.task_status[:streams.MAX_EVENTS] <= ACTIVE))
+                  & (os.task_status[:streams.MAX_EVENTS] <= ACTIVE) & (program.ev_tick[guard_rows] < t))
     # which guard instruction opened each row: the best-priority matching guard, as in _open_tasks
     spoken = program.in_valid & (program.in_tick <= t) & (program.in_kind == streams.GUARD)
     trig = jnp.array([jnp.any(open_guard & jnp.array([_matches(program, n, e) for e in range(streams.MAX_EVENTS)])

@@ -216,6 +216,20 @@ def test_live_labels_agree_with_the_oracle_episode(live_cfg):
     np.testing.assert_allclose(pool.action[0], rec.action, atol=1e-4)
     assert np.abs(pool.rgb[0].astype(int) - np.asarray(rec.rgb, int)).mean() < 1.0
     np.testing.assert_array_equal(pool.seg[0], np.asarray(rec.seg, np.int16))
+    # the gate's target turns on where the frame can show the object: a standing rule's trigger rises on
+    # the tick after its object was staged (the frame of the staging tick is rendered before it)
+    trig, seg = np.asarray(rec.trigger), np.asarray(rec.seg)
+    prog = jax.device_get(prog)
+    edges = [(t, n) for t in range(1, trig.shape[0]) for n in range(trig.shape[1])
+             if trig[t, n] and not trig[t - 1, n] and prog.in_tick[n] < t]
+    assert edges, "the stream should fire a guard after its instruction"
+    seen = 0
+    for t, n in edges:
+        (es,) = np.nonzero(prog.ev_valid & (prog.ev_tick == t - 1))
+        assert es.size, (t, n)
+        assert not np.isin(prog.ev_slot[es], seg[t - 1]).any(), (t, n)     # not in the frame before
+        seen += int(np.isin(prog.ev_slot[es], seg[t]).any())
+    assert seen >= (len(edges) + 1) // 2                                      # and in most frames after
     # the batch has the Loader's layout for this config
     spec = src.spec()
     b = src.batches(0).next()
