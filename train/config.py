@@ -89,6 +89,17 @@ class TrainConfig:
     # Per sample, each droppable context segment (state, memory) is removed with this
     # probability, so one model can be evaluated with those segments ablated.
     context_dropout: float = ranged(0.1, lo=0.0, hi=1.0)
+    # Image augmentation of the head camera in the train step (train/augment.py; openpi's recipe for
+    # a non-wrist camera): a crop keeping U[augment_crop, 1] of the area, resized back, a rotation of
+    # U[-augment_rotate, augment_rotate] degrees, and colour factors U[1 - s, 1 + s] for brightness,
+    # contrast and saturation. Geometric ops warp rgb and seg alike, colour ops rgb only; the frames
+    # of one window share a draw. Validation never augments. Strengths 0 (crop 1) are the identity.
+    augment: bool = False
+    augment_crop: float = ranged(0.9, lo=0.25, hi=1.0)
+    augment_rotate: float = ranged(5.0, lo=0.0, hi=45.0)
+    augment_brightness: float = ranged(0.3, lo=0.0, hi=1.0)
+    augment_contrast: float = ranged(0.4, lo=0.0, hi=1.0)
+    augment_saturation: float = ranged(0.5, lo=0.0, hi=1.0)
     # Run loop (train/loop.py).
     eval_every: int = ranged(500, lo=1)                 # validate on the held-out split every N steps
     eval_batches: int = ranged(8, lo=1)                 # at most this many validation batches per pass

@@ -13,6 +13,9 @@ replicated. XLA inserts the collectives, so the same code runs on one CPU
 device, on 8 forced host devices and on GPUs. The state is donated
 (`donate_argnums`), and nothing inside talks to the host.
 
+The train step augments the head camera's images when `train.augment` is on
+(train/augment.py, one key per sample from the step's key); `evaluate` never does.
+
 A step whose loss or gradient norm is not finite leaves params and optimizer
 state unchanged and counts itself in `skipped`; `bad_streak` counts such steps
 in a row and `bad_since` is the step that began the streak, so the loop can
@@ -31,11 +34,13 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from arms_jax.plumbing import mesh as mesh_lib
 from arms_jax.plumbing.errors import ConfigError
 from models.config import ModelConfig
+from train import augment
 from train import batch as B
 from train import loss as loss_lib
 from train import optim
 
 FSDP_MIN_BYTES = 4 * 2 ** 20
+AUGMENT_STREAM = 0x417567   # fold_in constant: the augmentation's key of a step
 
 
 class TrainState(NamedTuple):
@@ -130,6 +135,9 @@ def make_steps(mcfg: ModelConfig, tcfg: Any, tables: B.Tables, mesh: Mesh, state
     def train(state: TrainState, batch: dict, norm: dict) -> tuple[TrainState, dict]:
         # The key of micro-step k is a pure function of (seed, k): resuming replays it exactly.
         key = jax.random.fold_in(base_key, state.step)
+        # Augmentation draws from its own stream of the step key, so switching it on leaves the
+        # flow noise and dropout of every step as they were.
+        batch = augment.augment_batch(tcfg, jax.random.fold_in(key, AUGMENT_STREAM), batch)
         grad_fn = jax.value_and_grad(loss_lib.batch_loss, has_aux=True)
         (loss, metrics), grads = grad_fn(state.params, tables, weights, key, batch, norm, tcfg.context_dropout)
         params, opt_state, stats = opt.update(grads, state.opt_state, state.params)
