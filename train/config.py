@@ -132,16 +132,19 @@ class TrainConfig:
                                   f"(no leading/trailing '/'), got {pattern!r}")
 
 
+# Augmentation: on where a run trains on many streams for many steps (openpi augments pi0.5's
+# non-wrist cameras); off for `tiny`, the preset of tests and of `arms demo`'s few-step run
+# (a CPU run of it on few streams: `--train.augment on`, docs/TRAINING.md "Image augmentation").
 PRESETS: dict[str, TrainConfig] = {
     "tiny": TrainConfig(steps=200, batch_size=8, lr=1e-3, warmup_steps=10,
                         checkpoint_every=100, weight_decay=1e-4, eval_every=50, eval_batches=2),
     "small": TrainConfig(steps=5000, batch_size=64, lr=3e-4, warmup_steps=200,
-                         checkpoint_every=1000, ema_decay=0.999),
+                         checkpoint_every=1000, ema_decay=0.999, augment=True),
     "base": TrainConfig(steps=20000, batch_size=128, lr=1e-4, warmup_steps=1000,
-                        checkpoint_every=2000, ema_decay=0.999),
+                        checkpoint_every=2000, ema_decay=0.999, augment=True),
     # openpi's pi0.5 recipe: AdamW b2 0.95, clip 1.0, 1k warmup, cosine to lr/10, EMA 0.99.
     "pi05": TrainConfig(steps=30000, batch_size=32, lr=2.5e-5, warmup_steps=1000,
-                        weight_decay=1e-10, ema_decay=0.99, checkpoint_every=5000),
+                        weight_decay=1e-10, ema_decay=0.99, checkpoint_every=5000, augment=True),
 }
 
 DATA_PRESETS: dict[str, DataConfig] = {
