@@ -194,18 +194,42 @@ def step_setup(tmp_path_factory):
     def steps_for(augment: bool) -> step_lib.Steps:
         tcfg = dataclasses.replace(cfg.train, augment=augment)
         return step_lib.make_steps(cfg.model, tcfg, tables, mesh, state)
-    return steps_for(True), steps_for(False), state, step_lib.put_batch(batch, mesh), step_lib.put_norm(stats, mesh)
+    return steps_for, state, step_lib.put_batch(batch, mesh), step_lib.put_norm(stats, mesh)
 
 
-def test_train_step_augments_deterministically_and_evaluation_never(step_setup):
-    on, off, state, batch, norm = step_setup
-    run = lambda steps: steps.train(jax.tree.map(jnp.copy, state), batch, norm)[1]  # noqa: E731
-    a, b, c = run(on), run(on), run(off)
+def test_train_step_augments_deterministically_and_evaluate_never(step_setup, monkeypatch):
+    """One compiled step (augmentation on): the same state and batch give the same step; the step's
+    trace augments the batch under a key of its own, and the evaluation step's trace never does."""
+    steps_for, state, batch, norm = step_setup
+    calls = []
+    real = A.augment_batch
+
+    def spy(cfg, key, b):
+        calls.append(bool(cfg.augment))
+        return real(cfg, key, b)
+    monkeypatch.setattr(A, "augment_batch", spy)
+    on = steps_for(True)
+    run = lambda: on.train(jax.tree.map(jnp.copy, state), batch, norm)[1]  # noqa: E731
+    a, b = run(), run()
+    assert calls == [True]                                   # traced once, with augmentation on
     assert np.isfinite(float(a["total"]))
     for k in a:                                              # the same key: the same step
         np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]))
-    assert float(a["gate"]) != float(c["gate"])              # the augmented images reached the loss
+
+    def refuse(*_):
+        raise AssertionError("the evaluation step augmented its batch")
+    monkeypatch.setattr(A, "augment_batch", refuse)
+    on.evaluate.lower(state.params, batch, norm, jax.random.PRNGKey(1))   # traced only, not compiled
+
+
+@pytest.mark.slow  # four more compilations of the tiny policy's steps (~80 s on 2 loaded cores)
+def test_augmented_images_reach_the_loss_and_validation_reads_them_as_they_are(step_setup):
+    steps_for, state, batch, norm = step_setup
+    on, off = steps_for(True), steps_for(False)
+    a = on.train(jax.tree.map(jnp.copy, state), batch, norm)[1]
+    c = off.train(jax.tree.map(jnp.copy, state), batch, norm)[1]
+    assert float(a["gate"]) != float(c["gate"])
     key = jax.random.PRNGKey(1)
     ev_on, ev_off = on.evaluate(state.params, batch, norm, key), off.evaluate(state.params, batch, norm, key)
-    for k in ev_on:                                          # validation reads the images as they are
+    for k in ev_on:
         np.testing.assert_array_equal(np.asarray(ev_on[k]), np.asarray(ev_off[k]))
