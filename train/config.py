@@ -89,6 +89,17 @@ class TrainConfig:
     # Per sample, each droppable context segment (state, memory) is removed with this
     # probability, so one model can be evaluated with those segments ablated.
     context_dropout: float = ranged(0.1, lo=0.0, hi=1.0)
+    # Image augmentation of the head camera in the train step (train/augment.py; openpi's recipe for
+    # a non-wrist camera): a crop keeping U[augment_crop, 1] of the area, resized back, a rotation of
+    # U[-augment_rotate, augment_rotate] degrees, and colour factors U[1 - s, 1 + s] for brightness,
+    # contrast and saturation. Geometric ops warp rgb and seg alike, colour ops rgb only; the frames
+    # of one window share a draw. Validation never augments. Strengths 0 (crop 1) are the identity.
+    augment: bool = False
+    augment_crop: float = ranged(0.9, lo=0.25, hi=1.0)
+    augment_rotate: float = ranged(5.0, lo=0.0, hi=45.0)
+    augment_brightness: float = ranged(0.3, lo=0.0, hi=1.0)
+    augment_contrast: float = ranged(0.4, lo=0.0, hi=1.0)
+    augment_saturation: float = ranged(0.5, lo=0.0, hi=1.0)
     # Run loop (train/loop.py).
     eval_every: int = ranged(500, lo=1)                 # validate on the held-out split every N steps
     eval_batches: int = ranged(8, lo=1)                 # at most this many validation batches per pass
@@ -121,18 +132,21 @@ class TrainConfig:
                                   f"(no leading/trailing '/'), got {pattern!r}")
 
 
+# Augmentation: on where a run trains on many streams for many steps (openpi augments pi0.5's
+# non-wrist cameras); off for `tiny`, the preset of tests and of `arms demo`'s few-step run
+# (a CPU run of it on few streams: `--train.augment on`, docs/TRAINING.md "Image augmentation").
 PRESETS: dict[str, TrainConfig] = {
     "tiny": TrainConfig(steps=200, batch_size=8, lr=1e-3, warmup_steps=10,
                         checkpoint_every=100, weight_decay=1e-4, eval_every=50, eval_batches=2),
     "small": TrainConfig(steps=5000, batch_size=64, lr=3e-4, warmup_steps=200,
-                         checkpoint_every=1000, ema_decay=0.999),
+                         checkpoint_every=1000, ema_decay=0.999, augment=True),
     "compact": TrainConfig(steps=5000, batch_size=64, lr=3e-4, warmup_steps=200,
-                           checkpoint_every=1000, ema_decay=0.999),
+                           checkpoint_every=1000, ema_decay=0.999, augment=True),
     "base": TrainConfig(steps=20000, batch_size=128, lr=1e-4, warmup_steps=1000,
-                        checkpoint_every=2000, ema_decay=0.999),
+                        checkpoint_every=2000, ema_decay=0.999, augment=True),
     # openpi's pi0.5 recipe: AdamW b2 0.95, clip 1.0, 1k warmup, cosine to lr/10, EMA 0.99.
     "pi05": TrainConfig(steps=30000, batch_size=32, lr=2.5e-5, warmup_steps=1000,
-                        weight_decay=1e-10, ema_decay=0.99, checkpoint_every=5000),
+                        weight_decay=1e-10, ema_decay=0.99, checkpoint_every=5000, augment=True),
 }
 
 DATA_PRESETS: dict[str, DataConfig] = {
