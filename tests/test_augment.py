@@ -170,7 +170,7 @@ def test_config_fields_override_from_strings_and_are_range_checked():
     cfg = config.override(cfg, args)
     assert cfg.train.augment is False and cfg.train.augment_saturation == 0.2
     assert not config.preset("tiny").train.augment                     # the tests' and the demo's preset
-    assert all(config.preset(p).train.augment for p in ("small", "base", "pi05"))
+    assert all(config.preset(p).train.augment for p in ("compact", "small", "base", "pi05"))
     with pytest.raises(ConfigError, match="train.augment_crop"):
         config.override(cfg, {"train.augment_crop": "1.5"})
     with pytest.raises(ConfigError, match="train.augment_brightness"):
