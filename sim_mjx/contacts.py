@@ -21,7 +21,9 @@ segment, which differs from MuJoCo's contact depth beyond a few millimetres
 
 `plan_distance` runs forward kinematics (`mjx.kinematics`) of intended joint
 targets over the look-ahead horizon and labels a collision when the minimum
-distance over that horizon drops below `SimConfig.contact_margin`.
+distance over that horizon drops below `SimConfig.contact_margin`;
+`solo_plan_distance` adds, from the same kinematics, each arm's motion alone
+against the other arm's current pose (whose motion causes a collision).
 """
 from __future__ import annotations
 
@@ -246,6 +248,16 @@ def check_plan(plan_shape: tuple, cfg: Any) -> int:
     return h
 
 
+def _plan_poses(scene: Any, mjx_model: Any, data: Any, plan, h: int):
+    """Geom poses (xpos [h,ngeom,3], xmat [h,ngeom,3,3]) with the arm joints at plan[:h] (forward kinematics)."""
+    from mujoco import mjx
+
+    def at(target):
+        d = mjx.kinematics(mjx_model, data.replace(qpos=plan_qpos(scene, data.qpos, target)))
+        return d.geom_xpos, d.geom_xmat
+    return jax.vmap(at)(plan[:h])
+
+
 @precision.physics
 def plan_distance(scene: Any, mjx_model: Any, data: Any, plan, cfg: Optional[Any] = None):
     """Arm-arm distance along the intended motion of one env.
@@ -256,16 +268,46 @@ def plan_distance(scene: Any, mjx_model: Any, data: Any, plan, cfg: Optional[Any
     and whether the current pose or any of them is closer than cfg.contact_margin.
     cfg defaults to scene.cfg.
     """
-    from mujoco import mjx
     cfg = scene.cfg if cfg is None else cfg
     h = check_plan(tuple(plan.shape), cfg)
     geom_size = mjx_model.geom_size
-
-    def at(target):
-        d = mjx.kinematics(mjx_model, data.replace(qpos=plan_qpos(scene, data.qpos, target)))
-        return jnp.min(pair_distances(scene, d.geom_xpos, d.geom_xmat, geom_size))
-
-    min_dist = jax.vmap(at)(plan[:h])
+    xpos, xmat = _plan_poses(scene, mjx_model, data, plan, h)
+    min_dist = jax.vmap(lambda x, m: jnp.min(pair_distances(scene, x, m, geom_size)))(xpos, xmat)
     now = arm_distance(scene, mjx_model, data)
     collide = (jnp.minimum(now, jnp.min(min_dist)) < cfg.contact_margin)
     return min_dist, collide
+
+
+@precision.physics
+def solo_plan_distance(scene: Any, mjx_model: Any, data: Any, plan, cfg: Optional[Any] = None):
+    """`plan_distance` plus each arm's intended motion alone, against the other arm where it is now.
+
+    plan: f32[P,14] as in `plan_distance`. Returns (min_dist f32[H], collide bool[], solo f32[2,H],
+    now f32[]): min_dist and collide exactly as `plan_distance`; solo[a, h] the min signed distance
+    with arm a at plan[h] and the other arm at its current pose (data's geom poses); now the
+    distance at the current pose. Costs what `plan_distance` costs in kinematics (H poses): an
+    arm's geom poses depend on its own joints only (both chains hang from the fixed world), so a
+    solo pose takes one arm's geoms from the planned pose and the other's from `data`; only the
+    2H pair-distance evaluations are extra.
+    """
+    cfg = scene.cfg if cfg is None else cfg
+    h = check_plan(tuple(plan.shape), cfg)
+    geom_size = mjx_model.geom_size
+    xpos, xmat = _plan_poses(scene, mjx_model, data, plan, h)
+    left = np.zeros(scene.model.ngeom, bool)
+    left[np.asarray(scene.arm_geoms[0], np.int64)] = True
+    own = np.stack([left, ~left])                                  # [2, ngeom]: arm a's geoms move
+
+    def dist(x, m):
+        return jnp.min(pair_distances(scene, x, m, geom_size))
+
+    def solo(mask):
+        mx = jnp.where(mask[None, :, None], xpos, data.geom_xpos[None])
+        mm = jnp.where(mask[None, :, None, None], xmat, data.geom_xmat[None])
+        return jax.vmap(dist)(mx, mm)
+
+    min_dist = jax.vmap(dist)(xpos, xmat)
+    solo_dist = jnp.stack([solo(own[0]), solo(own[1])])
+    now = arm_distance(scene, mjx_model, data)
+    collide = (jnp.minimum(now, jnp.min(min_dist)) < cfg.contact_margin)
+    return min_dist, collide, solo_dist, now

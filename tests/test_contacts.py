@@ -155,6 +155,42 @@ def test_plan_distance_matches_per_pose_kinematics(scene):
     assert bool(collide) == (min(now, float(min_dist.min())) < 0.02)
 
 
+def test_solo_plan_distance_moves_one_arm_at_a_time(scene):
+    """solo[a, h]: arm a at plan[h], the other where it stands, against MuJoCo C on exactly that qpos."""
+    cfg = dataclasses.replace(scene.cfg, contact_horizon=3, contact_margin=0.02)
+    mm = scene.mjx_model("jax")
+    m, d = scene.model, mujoco.MjData(scene.model)
+    q0 = scene.home_qpos()
+    q0[scene.arm_qpos_adr[1][0]] = 0.9          # the right arm stands turned toward the middle
+    d.qpos[:] = q0
+    mujoco.mj_forward(m, d)
+    dx = mjx.put_data(m, d)
+    home = np.asarray(scene.home_qpos14, np.float32)
+    plan = np.tile(home, (4, 1))
+    plan[:, 7] = 0.9                             # the right arm's plan keeps its pose...
+    plan[1:, 8] = 0.5                            # ...but leans in
+    plan[1:, 0] = -0.7                           # the left arm swings toward it
+    plan[2:, 1] = 0.5
+    f = jax.jit(lambda dd, p: contacts.solo_plan_distance(scene, mm, dd, p, cfg))
+    min_dist, collide, solo, now = f(dx, jnp.asarray(plan))
+    ref_joint = contacts.plan_distance(scene, mm, dx, jnp.asarray(plan), cfg)
+    np.testing.assert_allclose(min_dist, ref_joint[0], atol=1e-6)
+    assert bool(collide) == bool(ref_joint[1]) and solo.shape == (2, 3)
+    pairs = contacts.pair_table(scene).pairs
+    for a in range(2):
+        for k in range(3):
+            dk = mujoco.MjData(m)
+            full = np.asarray(contacts.plan_qpos(scene, jnp.asarray(q0), jnp.asarray(plan[k])))
+            q = q0.copy()
+            for adr in (*scene.arm_qpos_adr[a], *scene.gripper_qpos_adr[a]):
+                q[adr] = full[adr]               # only arm a takes the plan
+            dk.qpos[:] = q
+            mujoco.mj_kinematics(m, dk)
+            mj = min(mujoco.mj_geomDistance(m, dk, int(g1), int(g2), 10.0, None) for g1, g2 in pairs)
+            assert abs(float(solo[a, k]) - mj) < 2e-3, (a, k, float(solo[a, k]), mj)
+    assert abs(float(now) - float(contacts.arm_distance(scene, mm, dx))) < 1e-6
+
+
 def test_bad_plan_and_horizon(scene):
     mm = scene.mjx_model("jax")
     d = mujoco.MjData(scene.model)
