@@ -16,8 +16,11 @@ policy must infer; the oracle turns that into behaviour and labels:
   arm still on its way to a lower-tier guard object turns to a more urgent
   one (`_preempt`);
 * **serialization**: every tick the contact query runs on both arms'
-  intended motion (`contacts.plan_distance`); on a predicted collision the
-  arm that started later holds still until the path is clear;
+  intended motion and on each arm's motion alone against the other arm where
+  it stands (`contacts.solo_plan_distance`); on a predicted collision the arm
+  whose own motion causes it holds still until the path is clear (both or
+  neither: the one already held, else the later-started one), and an arm
+  moving into an idle one waits a bounded time (`_serialize`);
 * **labels**: gate target per instruction slot, primitive per arm, the
   collision flag, the recall target, per-arm decision (mode, slot,
   destination) and completion events for the memory.
@@ -48,9 +51,11 @@ VERB_OF_DEST = ("stowed", "boxed", "placed")     # a completed action's verb, by
 @dataclasses.dataclass(frozen=True)
 class OracleConfig:
     """reach: max xy distance (m) from an arm's base for an object or destination it serves;
-    shared_half_width: |x| (m) below which the table is both arms' space (see `_dispatch`)."""
+    shared_half_width: |x| (m) below which the table is both arms' space (see `_dispatch`);
+    idle_wait: ticks in a row a busy arm holds before moving on past an idle arm (`_serialize`)."""
     reach: float = 0.60
     shared_half_width: float = 0.12
+    idle_wait: int = 25
     expert: expert.ExpertConfig = expert.ExpertConfig(plan_horizon=16)
 
 
@@ -78,6 +83,7 @@ class OracleState(NamedTuple):
     hist_tick: jax.Array
     hist_n: jax.Array
     paused: jax.Array          # [2]
+    waited: jax.Array          # [2] ticks in a row held behind an idle arm
     last_action: jax.Array     # [14]
     prev_pinch: jax.Array      # [2,3]
 
@@ -93,7 +99,7 @@ def init(scene) -> OracleState:
         arm_task=z(2, -1), arm_cmd=z(2, 0), arm_start=z(2, -1),
         hist_uid=z(HISTORY, -1), hist_arm=z(HISTORY, -1), hist_class=z(HISTORY, -1), hist_dest=z(HISTORY, -1),
         hist_tick=z(HISTORY, -1), hist_n=jnp.int32(0),
-        paused=z(2, False, bool), last_action=jnp.asarray(scene.home_qpos14, jnp.float32),
+        paused=z(2, False, bool), waited=z(2, 0), last_action=jnp.asarray(scene.home_qpos14, jnp.float32),
         # a fresh mjx.Data has no site poses yet: the first tick's speed is unknown (0)
         prev_pinch=jnp.full((2, 3), jnp.nan, jnp.float32))
 
@@ -350,6 +356,37 @@ def _commands(scene, os: OracleState, slot_uid, contain) -> expert.Command:
     return expert.stack_commands(*cmds)
 
 
+def _serialize(cfg: OracleConfig, os: OracleState, busy, collide, solo, now, margin) -> tuple[jax.Array, jax.Array]:
+    """Which arm holds still this tick. Returns (paused bool[2], waited i32[2]).
+
+    busy bool[2]: the arm has a task; collide: the contact query on both arms' intended motion;
+    solo f32[2,H]: each arm's own motion against the other arm where it stands now; now f32: the
+    distance now (`contacts.solo_plan_distance`); margin: the contact margin (m).
+
+    An arm *causes* the collision when it is busy and its own motion comes closer than the margin
+    (and closer than now: moving out of a near touch is not the cause). On a collision, hold
+      * the one arm that causes it: the other's motion is then clear of the held pose, whichever
+        started first (holding the later arm lets the earlier one run into it);
+      * both or neither (both busy): the arm held last tick, else the later-started one; keeping
+        the held arm stops holds from swapping tick by tick, where each swap lets both arms move;
+      * a busy arm moving into an idle one: at most `cfg.idle_wait` ticks in a row, then it goes
+        on. The expert has no motion for an idle arm, which stands at home (where every task's
+        retreat ends), so only its next task can clear the path: waiting longer would stall the
+        task for nothing. The wait lets an arm that just came home settle; going on afterwards is
+        safe unless the path touches (a still arm near the path is no violation).
+    """
+    cause = busy & (jnp.min(solo, -1) < jnp.minimum(margin, now))
+    later = jnp.where(os.arm_start[0] > os.arm_start[1], 0, 1)
+    prev = jnp.where(os.paused[0], 0, jnp.where(os.paused[1], 1, later))
+    arm = jnp.where(cause[0] != cause[1], jnp.where(cause[0], 0, 1), prev)
+    both = busy.all()
+    want = collide & (both | cause.any())
+    behind_idle = want & ~both
+    count = jnp.where(behind_idle, os.waited[arm] + 1, 0)
+    hold = want & ~(count > cfg.idle_wait)
+    return jnp.zeros((2,), bool).at[arm].set(hold), jnp.zeros((2,), jnp.int32).at[arm].set(count)
+
+
 # ------------------------------------------------------------------ one tick
 
 class TickRecord(NamedTuple):
@@ -386,6 +423,9 @@ def tick(env, cfg: OracleConfig, state, os: OracleState, program: streams.Stream
     """One control tick of the oracle in a staged stream: stage, decide, act, label.
 
     state: the env's State (one env); returns (state, os, TickRecord).
+    Contact queries per tick: one `contacts.solo_plan_distance` on the expert's plan (H =
+    contact_horizon forward-kinematics poses, 3H + 1 arm-pair distance sets: joint, each arm
+    alone, now) and one `contacts.arm_distance` after the step (the `min_dist` fact).
     """
     scene = env.scene
     seen = state.obs, state.info.get("obj_id")
@@ -408,12 +448,10 @@ def tick(env, cfg: OracleConfig, state, os: OracleState, program: streams.Stream
     cmds = _commands(scene, os, slot_uid, contain)
     action, new_ex, info = expert.expert_step(scene, model, data, os.expert, cmds, cfg.expert)
 
-    # serialize: on a predicted collision the later-started busy arm holds still
-    _, collide = contacts.plan_distance(scene, model, data, info["plan"], scene.cfg)
+    # serialize: one contact query (the plan's kinematics once; joint and solo distances)
+    _, collide, solo, now = contacts.solo_plan_distance(scene, model, data, info["plan"], scene.cfg)
     busy = os.arm_task >= 0
-    later = jnp.where(os.arm_start[0] > os.arm_start[1], 0, 1)
-    hold = collide & busy.all()
-    paused = jnp.zeros((2,), bool).at[later].set(hold)
+    paused, waited = _serialize(cfg, os, busy, collide, solo, now, scene.cfg.contact_margin)
     keep = lambda old, new: jnp.where(paused.reshape((2,) + (1,) * (old.ndim - 1)), old, new)  # noqa: E731
     arms = jax.tree.map(keep, os.expert.arms, new_ex.arms)
     new_ex = dataclasses.replace(new_ex, arms=arms)
@@ -450,7 +488,8 @@ def tick(env, cfg: OracleConfig, state, os: OracleState, program: streams.Stream
 
     os = os._replace(expert=new_ex, task_status=status, task_end=end, arm_task=arm_task,
                      hist_uid=h_uid, hist_arm=h_arm, hist_class=h_cls, hist_dest=h_dest, hist_tick=h_tick,
-                     hist_n=jnp.minimum(h_n, HISTORY), paused=paused, last_action=held_action)
+                     hist_n=jnp.minimum(h_n, HISTORY), paused=paused, waited=waited,
+                     last_action=held_action)
     state = env.step(state, held_action)
 
     # labels and facts of this tick

@@ -155,3 +155,96 @@ def test_a_tall_object_standing_in_the_shallow_tray_is_in_it(scene):
     assert got == [streams.TRAY, streams.TRAY, -1, -1, streams.BIN, -1, -1, -1]
     # without the class heights only the centre rule applies: the standing carton is missed
     assert int(facts.containment(scene, data, present)[0]) == -1
+
+
+# ------------------------------------------------------------------ serialization (real arm geometry)
+
+@pytest.fixture(scope="module")
+def solo_query(scene):
+    """(jitted solo_plan_distance(data, plan), data of an ALOHA pose q14) on the scene's kinematics."""
+    import jax
+    import mujoco
+    from mujoco import mjx
+    from sim_mjx import contacts
+    mm = scene.mjx_model("jax")
+
+    def data_at(q14):
+        d = mujoco.MjData(scene.model)
+        d.qpos[:] = np.asarray(contacts.plan_qpos(scene, jnp.asarray(scene.home_qpos()), jnp.asarray(q14)))
+        mujoco.mj_forward(scene.model, d)
+        return mjx.put_data(scene.model, d)
+    return jax.jit(lambda d, p: contacts.solo_plan_distance(scene, mm, d, p, scene.cfg)), data_at
+
+
+def _swing(scene):
+    """The right arm stands turned into the middle; the left arm's plan swings its waist into it."""
+    home = np.asarray(scene.home_qpos14, np.float32)
+    right = home.copy()
+    right[7:9] = (1.2, 0.4)
+    h = scene.cfg.contact_horizon
+    plan = np.tile(right, (h, 1))
+    s = (np.arange(1, h + 1) / h)[:, None]
+    plan[:, 0:2] = (1 - s) * home[0:2] + s * np.array([-1.2, 0.4])
+    return right, plan
+
+
+def _serialize(os, busy, query):
+    _, collide, solo, now = query
+    return oracle._serialize(CFG, os, jnp.asarray(busy), collide, solo, now, 0.02)
+
+
+def test_the_arm_whose_own_motion_collides_is_held(scene, solo_query):
+    """The right arm started later and stands still; the left arm swings into it. The old rule
+    (hold the later-started arm) froze the right arm in the left's path; the left must hold."""
+    f, data_at = solo_query
+    right, plan = _swing(scene)
+    q = f(data_at(right), jnp.asarray(plan))
+    _, collide, solo, now = q
+    assert bool(collide) and float(solo[0].min()) < 0.02 <= float(now)      # the swing alone comes too close
+    assert float(solo[1].min()) >= float(now) - 1e-6                        # the still arm does not
+    os = oracle.init(scene)._replace(arm_task=jnp.array([0, 1]), arm_start=jnp.array([10, 50]))
+    paused, waited = _serialize(os, [True, True], q)
+    assert np.asarray(paused).tolist() == [True, False]                     # the old rule: [False, True]
+    assert np.asarray(waited).tolist() == [0, 0]                            # both busy: no idle wait
+    # once the right arm is out of the way (home), nobody holds
+    home = np.asarray(scene.home_qpos14, np.float32)
+    plan_home = plan.copy()
+    plan_home[:, 7:] = home[7:]
+    _, collide, _, _ = clear = f(data_at(home), jnp.asarray(plan_home))
+    assert not bool(collide) and not np.asarray(_serialize(os, [True, True], clear)[0]).any()
+
+
+def test_when_both_motions_collide_the_held_arm_stays_held(scene, solo_query):
+    """Both arms' own motions collide: the later-started arm holds, and keeps holding on the next
+    ticks even if it started first (no tick-by-tick swaps, each of which lets both arms move)."""
+    f, data_at = solo_query
+    right, plan = _swing(scene)
+    q = f(data_at(right), jnp.asarray(plan))
+    _, collide, solo, now = q
+    both_cause = (None, collide, jnp.stack([solo[0], solo[0]]), now)        # the right arm's motion collides too
+    os = oracle.init(scene)._replace(arm_task=jnp.array([0, 1]), arm_start=jnp.array([10, 50]))
+    paused, _ = _serialize(os, [True, True], both_cause)
+    assert np.asarray(paused).tolist() == [False, True]
+    os = os._replace(paused=paused, arm_start=jnp.array([50, 10]))          # now the left is the later one
+    assert np.asarray(_serialize(os, [True, True], both_cause)[0]).tolist() == [False, True]
+
+
+def test_a_busy_arm_waits_a_bounded_time_behind_an_idle_one(scene, solo_query):
+    """The right arm is idle where the left arm's motion goes (the old rule: no hold at all). The
+    left arm holds for idle_wait ticks in a row, then goes on; a clear tick resets the count."""
+    f, data_at = solo_query
+    right, plan = _swing(scene)
+    q = f(data_at(right), jnp.asarray(plan))
+    os = oracle.init(scene)._replace(arm_task=jnp.array([0, -1]), arm_start=jnp.array([10, -1]))
+    held = []
+    for _ in range(CFG.idle_wait + 3):
+        paused, waited = _serialize(os, [True, False], q)
+        held.append(bool(paused[0]))
+        assert not bool(paused[1])
+        os = os._replace(paused=paused, waited=waited)
+    assert held == [True] * CFG.idle_wait + [False] * 3
+    home = np.asarray(scene.home_qpos14, np.float32)
+    clear = f(data_at(home), jnp.asarray(np.tile(home, (scene.cfg.contact_horizon, 1))))
+    paused, waited = _serialize(os, [True, False], clear)
+    assert not np.asarray(paused).any() and np.asarray(waited).tolist() == [0, 0]
+    assert bool(_serialize(os._replace(waited=waited), [True, False], q)[0][0])     # waits again
