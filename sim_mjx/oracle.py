@@ -17,10 +17,11 @@ policy must infer; the oracle turns that into behaviour and labels:
   one (`_preempt`);
 * **serialization**: every tick the contact query runs on both arms'
   intended motion and on each arm's motion alone against the other arm where
-  it stands (`contacts.solo_plan_distance`); on a predicted collision the arm
-  whose own motion causes it holds still until the path is clear (both or
-  neither: the one already held, else the later-started one), and an arm
-  moving into an idle one waits a bounded time (`_serialize`);
+  it stands (`contacts.solo_plan_distance`); on a predicted approach closer
+  than `OracleConfig.hold_margin` the arm whose own motion causes it holds
+  still until the path is clear (both or neither: the one already held, else
+  the later-started one), and an arm moving into an idle one waits a bounded
+  time (`_serialize`);
 * **labels**: gate target per instruction slot, primitive per arm, the
   collision flag, the recall target, per-arm decision (mode, slot,
   destination) and completion events for the memory.
@@ -52,9 +53,13 @@ VERB_OF_DEST = ("stowed", "boxed", "placed")     # a completed action's verb, by
 class OracleConfig:
     """reach: max xy distance (m) from an arm's base for an object or destination it serves;
     shared_half_width: |x| (m) below which the table is both arms' space (see `_dispatch`);
+    hold_margin: predicted arm-arm distance (m) under which an arm holds still (`_serialize`); wider
+    than the collision label's `SimConfig.contact_margin`, since the arms track their planned
+    targets only to about a centimetre and a hold at the label's margin comes too late;
     idle_wait: ticks in a row a busy arm holds before moving on past an idle arm (`_serialize`)."""
     reach: float = 0.60
     shared_half_width: float = 0.12
+    hold_margin: float = 0.04
     idle_wait: int = 25
     expert: expert.ExpertConfig = expert.ExpertConfig(plan_horizon=16)
 
@@ -356,15 +361,16 @@ def _commands(scene, os: OracleState, slot_uid, contain) -> expert.Command:
     return expert.stack_commands(*cmds)
 
 
-def _serialize(cfg: OracleConfig, os: OracleState, busy, collide, solo, now, margin) -> tuple[jax.Array, jax.Array]:
+def _serialize(cfg: OracleConfig, os: OracleState, busy, min_dist, solo, now) -> tuple[jax.Array, jax.Array]:
     """Which arm holds still this tick. Returns (paused bool[2], waited i32[2]).
 
-    busy bool[2]: the arm has a task; collide: the contact query on both arms' intended motion;
-    solo f32[2,H]: each arm's own motion against the other arm where it stands now; now f32: the
-    distance now (`contacts.solo_plan_distance`); margin: the contact margin (m).
+    busy bool[2]: the arm has a task; from `contacts.solo_plan_distance`: min_dist f32[H] along
+    both arms' intended motion, solo f32[2,H] each arm's own motion against the other arm where it
+    stands now, now f32 the distance now.
 
-    An arm *causes* the collision when it is busy and its own motion comes closer than the margin
-    (and closer than now: moving out of a near touch is not the cause). On a collision, hold
+    A collision is predicted when the arms come closer than `cfg.hold_margin` now or along the
+    joint motion. An arm *causes* it when it is busy and its own motion comes closer than the
+    margin (and closer than now: moving out of a near touch is not the cause). On a collision, hold
       * the one arm that causes it: the other's motion is then clear of the held pose, whichever
         started first (holding the later arm lets the earlier one run into it);
       * both or neither (both busy): the arm held last tick, else the later-started one; keeping
@@ -375,6 +381,8 @@ def _serialize(cfg: OracleConfig, os: OracleState, busy, collide, solo, now, mar
         task for nothing. The wait lets an arm that just came home settle; going on afterwards is
         safe unless the path touches (a still arm near the path is no violation).
     """
+    margin = cfg.hold_margin
+    collide = jnp.minimum(now, jnp.min(min_dist)) < margin
     cause = busy & (jnp.min(solo, -1) < jnp.minimum(margin, now))
     later = jnp.where(os.arm_start[0] > os.arm_start[1], 0, 1)
     prev = jnp.where(os.paused[0], 0, jnp.where(os.paused[1], 1, later))
@@ -399,7 +407,7 @@ class TickRecord(NamedTuple):
     proprio: jax.Array         # f32[14]
     trigger: jax.Array         # bool[N] gate target per instruction slot
     primitive: jax.Array       # i32[2]
-    collision: jax.Array       # bool   predicted along the intended motion
+    collision: jax.Array       # bool   predicted along the intended motion (SimConfig.contact_margin)
     min_dist: jax.Array        # f32    arm-arm distance now
     recall_target: jax.Array   # i32    object id of the open recall / relocate task, -1
     arm_mode: jax.Array        # i32[2] MODES
@@ -413,7 +421,7 @@ class TickRecord(NamedTuple):
     containment: jax.Array     # i32[S]
     held_by: jax.Array         # i32[S]
     arm_speed: jax.Array       # f32[2]
-    paused: jax.Array          # bool[2]
+    paused: jax.Array          # bool[2] held still (OracleConfig.hold_margin, `_serialize`)
     rgb: jax.Array | None = None    # u8[H,W,3] head camera (when the env renders)
     depth: jax.Array | None = None  # f16[H,W]
     seg: jax.Array | None = None    # i32[H,W] segmentation codes (sim_mjx.camera.seg_codes)
@@ -449,9 +457,9 @@ def tick(env, cfg: OracleConfig, state, os: OracleState, program: streams.Stream
     action, new_ex, info = expert.expert_step(scene, model, data, os.expert, cmds, cfg.expert)
 
     # serialize: one contact query (the plan's kinematics once; joint and solo distances)
-    _, collide, solo, now = contacts.solo_plan_distance(scene, model, data, info["plan"], scene.cfg)
+    min_dist, collide, solo, now = contacts.solo_plan_distance(scene, model, data, info["plan"], scene.cfg)
     busy = os.arm_task >= 0
-    paused, waited = _serialize(cfg, os, busy, collide, solo, now, scene.cfg.contact_margin)
+    paused, waited = _serialize(cfg, os, busy, min_dist, solo, now)
     keep = lambda old, new: jnp.where(paused.reshape((2,) + (1,) * (old.ndim - 1)), old, new)  # noqa: E731
     arms = jax.tree.map(keep, os.expert.arms, new_ex.arms)
     new_ex = dataclasses.replace(new_ex, arms=arms)

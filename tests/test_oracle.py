@@ -176,21 +176,22 @@ def solo_query(scene):
     return jax.jit(lambda d, p: contacts.solo_plan_distance(scene, mm, d, p, scene.cfg)), data_at
 
 
-def _swing(scene):
-    """The right arm stands turned into the middle; the left arm's plan swings its waist into it."""
+def _swing(scene, waist=-1.2):
+    """The right arm stands turned into the middle; the left arm's plan swings its waist (to
+    `waist`) into it."""
     home = np.asarray(scene.home_qpos14, np.float32)
     right = home.copy()
     right[7:9] = (1.2, 0.4)
     h = scene.cfg.contact_horizon
     plan = np.tile(right, (h, 1))
     s = (np.arange(1, h + 1) / h)[:, None]
-    plan[:, 0:2] = (1 - s) * home[0:2] + s * np.array([-1.2, 0.4])
+    plan[:, 0:2] = (1 - s) * home[0:2] + s * np.array([waist, 0.4])
     return right, plan
 
 
 def _serialize(os, busy, query):
-    _, collide, solo, now = query
-    return oracle._serialize(CFG, os, jnp.asarray(busy), collide, solo, now, 0.02)
+    min_dist, _, solo, now = query
+    return oracle._serialize(CFG, os, jnp.asarray(busy), min_dist, solo, now)
 
 
 def test_the_arm_whose_own_motion_collides_is_held(scene, solo_query):
@@ -199,8 +200,9 @@ def test_the_arm_whose_own_motion_collides_is_held(scene, solo_query):
     f, data_at = solo_query
     right, plan = _swing(scene)
     q = f(data_at(right), jnp.asarray(plan))
-    _, collide, solo, now = q
-    assert bool(collide) and float(solo[0].min()) < 0.02 <= float(now)      # the swing alone comes too close
+    min_dist, collide, solo, now = q
+    assert bool(collide) and float(solo[0].min()) < 0.02                    # the swing alone touches
+    assert float(min_dist.min()) < CFG.hold_margin <= float(now)
     assert float(solo[1].min()) >= float(now) - 1e-6                        # the still arm does not
     os = oracle.init(scene)._replace(arm_task=jnp.array([0, 1]), arm_start=jnp.array([10, 50]))
     paused, waited = _serialize(os, [True, True], q)
@@ -210,8 +212,20 @@ def test_the_arm_whose_own_motion_collides_is_held(scene, solo_query):
     home = np.asarray(scene.home_qpos14, np.float32)
     plan_home = plan.copy()
     plan_home[:, 7:] = home[7:]
-    _, collide, _, _ = clear = f(data_at(home), jnp.asarray(plan_home))
-    assert not bool(collide) and not np.asarray(_serialize(os, [True, True], clear)[0]).any()
+    min_dist, _, _, now = clear = f(data_at(home), jnp.asarray(plan_home))
+    assert min(float(min_dist.min()), float(now)) > CFG.hold_margin and not np.asarray(_serialize(os, [True, True], clear)[0]).any()
+
+
+def test_an_approach_inside_the_hold_margin_holds_before_the_label_says_collision(scene, solo_query):
+    """The arms track their targets only to about a centimetre: a hold at the label's margin comes
+    too late. A swing that ends 2-4 cm from the still arm holds it; the label stays as it was."""
+    f, data_at = solo_query
+    right, plan = _swing(scene, waist=-1.0)
+    q = f(data_at(right), jnp.asarray(plan))
+    min_dist, collide, _, _ = q
+    assert scene.cfg.contact_margin < float(min_dist.min()) < CFG.hold_margin and not bool(collide)
+    os = oracle.init(scene)._replace(arm_task=jnp.array([0, 1]), arm_start=jnp.array([10, 50]))
+    assert np.asarray(_serialize(os, [True, True], q)[0]).tolist() == [True, False]
 
 
 def test_when_both_motions_collide_the_held_arm_stays_held(scene, solo_query):
@@ -220,8 +234,8 @@ def test_when_both_motions_collide_the_held_arm_stays_held(scene, solo_query):
     f, data_at = solo_query
     right, plan = _swing(scene)
     q = f(data_at(right), jnp.asarray(plan))
-    _, collide, solo, now = q
-    both_cause = (None, collide, jnp.stack([solo[0], solo[0]]), now)        # the right arm's motion collides too
+    min_dist, collide, solo, now = q
+    both_cause = (min_dist, collide, jnp.stack([solo[0], solo[0]]), now)    # the right arm's motion collides too
     os = oracle.init(scene)._replace(arm_task=jnp.array([0, 1]), arm_start=jnp.array([10, 50]))
     paused, _ = _serialize(os, [True, True], both_cause)
     assert np.asarray(paused).tolist() == [False, True]
