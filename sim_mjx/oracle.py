@@ -19,9 +19,9 @@ policy must infer; the oracle turns that into behaviour and labels:
   intended motion and on each arm's motion alone against the other arm where
   it stands (`contacts.solo_plan_distance`); on a predicted approach closer
   than `OracleConfig.hold_margin` the arm whose own motion causes it holds
-  still until the path is clear (both or neither: the one already held, else
-  the later-started one), and an arm moving into an idle one waits a bounded
-  time (`_serialize`);
+  still until the path is clear (both: the one that comes closer; neither:
+  the one already held, else the later-started one), and an arm moving into
+  an idle one waits a bounded time (`_serialize`);
 * **labels**: gate target per instruction slot, primitive per arm, the
   collision flag, the recall target, per-arm decision (mode, slot,
   destination) and completion events for the memory.
@@ -373,8 +373,11 @@ def _serialize(cfg: OracleConfig, os: OracleState, busy, min_dist, solo, now) ->
     margin (and closer than now: moving out of a near touch is not the cause). On a collision, hold
       * the one arm that causes it: the other's motion is then clear of the held pose, whichever
         started first (holding the later arm lets the earlier one run into it);
-      * both or neither (both busy): the arm held last tick, else the later-started one; keeping
-        the held arm stops holds from swapping tick by tick, where each swap lets both arms move;
+      * both: the one whose own motion comes closer; no hold clears the path then, but the arm
+        left moving has the larger clearance (ties as neither);
+      * neither (both busy, their motions meet): the arm held last tick, else the later-started
+        one; keeping the held arm stops holds from swapping tick by tick, each swap letting both
+        arms move;
       * a busy arm moving into an idle one: at most `cfg.idle_wait` ticks in a row, then it goes
         on. The expert has no motion for an idle arm, which stands at home (where every task's
         retreat ends), so only its next task can clear the path: waiting longer would stall the
@@ -383,10 +386,12 @@ def _serialize(cfg: OracleConfig, os: OracleState, busy, min_dist, solo, now) ->
     """
     margin = cfg.hold_margin
     collide = jnp.minimum(now, jnp.min(min_dist)) < margin
-    cause = busy & (jnp.min(solo, -1) < jnp.minimum(margin, now))
+    closest = jnp.min(solo, -1)
+    cause = busy & (closest < jnp.minimum(margin, now))
     later = jnp.where(os.arm_start[0] > os.arm_start[1], 0, 1)
     prev = jnp.where(os.paused[0], 0, jnp.where(os.paused[1], 1, later))
-    arm = jnp.where(cause[0] != cause[1], jnp.where(cause[0], 0, 1), prev)
+    deeper = jnp.where(closest[0] < closest[1], 0, jnp.where(closest[1] < closest[0], 1, prev))
+    arm = jnp.where(cause[0] != cause[1], jnp.where(cause[0], 0, 1), jnp.where(cause.all(), deeper, prev))
     both = busy.all()
     want = collide & (both | cause.any())
     behind_idle = want & ~both

@@ -228,19 +228,24 @@ def test_an_approach_inside_the_hold_margin_holds_before_the_label_says_collisio
     assert np.asarray(_serialize(os, [True, True], q)[0]).tolist() == [True, False]
 
 
-def test_when_both_motions_collide_the_held_arm_stays_held(scene, solo_query):
-    """Both arms' own motions collide: the later-started arm holds, and keeps holding on the next
-    ticks even if it started first (no tick-by-tick swaps, each of which lets both arms move)."""
+def test_when_both_motions_collide_the_closer_one_holds(scene, solo_query):
+    """Both arms' own motions collide: the one that comes closer holds (the other moves with more
+    clearance). Equally close: the later-started arm holds, and keeps holding on the next ticks
+    even if it started first (no tick-by-tick swaps, each of which lets both arms move)."""
     f, data_at = solo_query
     right, plan = _swing(scene)
-    q = f(data_at(right), jnp.asarray(plan))
-    min_dist, collide, solo, now = q
-    both_cause = (min_dist, collide, jnp.stack([solo[0], solo[0]]), now)    # the right arm's motion collides too
+    min_dist, collide, solo, now = f(data_at(right), jnp.asarray(plan))
+    _, _, solo_near, _ = f(data_at(right), jnp.asarray(_swing(scene, waist=-1.0)[1]))
     os = oracle.init(scene)._replace(arm_task=jnp.array([0, 1]), arm_start=jnp.array([10, 50]))
-    paused, _ = _serialize(os, [True, True], both_cause)
+    # the right arm's own motion collides too, less deeply than the left's (-1 cm) or more
+    for right_solo, held in ((solo_near[0], [True, False]), (solo[0] - 0.01, [False, True])):
+        q = (min_dist, collide, jnp.stack([solo[0], right_solo]), now)
+        assert np.asarray(_serialize(os, [True, True], q)[0]).tolist() == held
+    tie = (min_dist, collide, jnp.stack([solo[0], solo[0]]), now)
+    paused, _ = _serialize(os, [True, True], tie)
     assert np.asarray(paused).tolist() == [False, True]
     os = os._replace(paused=paused, arm_start=jnp.array([50, 10]))          # now the left is the later one
-    assert np.asarray(_serialize(os, [True, True], both_cause)[0]).tolist() == [False, True]
+    assert np.asarray(_serialize(os, [True, True], tie)[0]).tolist() == [False, True]
 
 
 def test_a_busy_arm_waits_a_bounded_time_behind_an_idle_one(scene, solo_query):
