@@ -105,6 +105,16 @@ def test_one_epoch_covers_every_train_tick_exactly_once(dset):
     assert {e["id"] for e in ds.select(index, "val")}.isdisjoint({s for s, _ in seen})
 
 
+def test_subset_reads_only_its_streams_and_keeps_split_indices(dset):
+    train = ds.select(ds.load_index(dset), "train")
+    with Loader(dset, CFG, batch_size=16, epochs=1, subset=[1, 3]) as L:
+        seen = {(L.stream_ids[s], t) for b in L for s, t, v in zip(b["stream"], b["tick"], b["valid"]) if v}
+    assert seen == {(train[i]["id"], t) for i in (1, 3) for t in range(train[i]["ticks"])}
+    for bad in ([], [len(train)], [-1]):
+        with pytest.raises(DataError, match="subset"):
+            Loader(dset, CFG, batch_size=4, subset=bad)
+
+
 def _order(dset, cfg, seed, n=6):
     with Loader(dset, cfg, batch_size=8, seed=seed) as L:
         return [(b["stream"].copy(), b["tick"].copy(), b["rgb"].copy()) for b in _take(L, n)]

@@ -26,7 +26,7 @@ import dataclasses
 import multiprocessing
 import warnings
 from pathlib import Path
-from typing import Any, Callable, Iterator, Optional
+from typing import Any, Callable, Iterator, Optional, Sequence
 
 import numpy as np
 
@@ -188,11 +188,14 @@ class Loader:
     which per-instruction labels such as `trigger` are indexed by) go to that slot.
     Otherwise slot 0 holds the latest foreground instruction issued at or before t and
     slots 1.. the newest guard / recall instructions in issue order.
+
+    subset: indices into the split's streams (`stream_ids`) to read, instead of all of
+    them (the `stream` field still indexes the whole split).
     """
 
     def __init__(self, dataset_dir: str | Path, cfg: DataConfig, *, batch_size: int, split: Optional[str] = "train",
                  seed: int = 0, epochs: Optional[int] = None, shuffle: bool = True,
-                 strict: Optional[bool] = None):
+                 strict: Optional[bool] = None, subset: Optional[Sequence[int]] = None):
         self.dir = Path(dataset_dir)
         self.cfg, self.batch_size, self.seed = cfg, int(batch_size), int(seed)
         self.epochs, self.shuffle = epochs, shuffle
@@ -204,6 +207,11 @@ class Loader:
         if not self.entries:
             raise DataError(f"{self.dir / ds.INDEX_NAME}: no streams in split {split!r}")
         self.stream_ids = [e["id"] for e in self.entries]
+        self.subset = sorted(set(int(i) for i in subset)) if subset is not None else list(range(len(self.entries)))
+        bad = [i for i in self.subset if not 0 <= i < len(self.entries)]
+        if bad or not self.subset:
+            raise DataError(f"subset: expected indices into the {len(self.entries)} streams of split {split!r}, "
+                            f"got {list(subset) if subset is not None else None}")
         ref = self.entries[0]
         self.image_shape = (int(ref["height"]), int(ref["width"]), 3)
         self.label_specs = {n: (tuple(s["shape"]), s["dtype"]) for n, s in sorted(ref["labels"].items())}
@@ -295,7 +303,7 @@ class Loader:
 
     def _streams_of_epoch(self) -> Iterator[_Stream]:
         """Good streams of one epoch in (seeded) order; shards are read one ahead."""
-        good = [i for i in range(len(self.entries)) if self.entries[i]["id"] not in self.bad_shards]
+        good = [i for i in self.subset if self.entries[i]["id"] not in self.bad_shards]
         if not good:
             raise DataError(f"{self.dir}: no readable streams left ({self.skipped} bad shards skipped)")
         order = [good[j] for j in self._rng.permutation(len(good))] if self.shuffle else good

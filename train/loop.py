@@ -15,7 +15,10 @@ Run directory::
 Exact resume. Micro-batch k's data and PRNG key are pure functions of
 (train.seed, k): the loader is restarted with a seed derived from the segment
 index at every checkpoint_every boundary and, on resume, fast-forwarded to the
-position inside the segment; the step's key is fold_in(seed key, k). So
+position inside the segment; the step's key is fold_in(seed key, k). A segment
+reads the next slice of one seeded sequence of epoch orders over the training
+streams (`segment_streams`), about as many streams as its samples fill, so
+the segments of an epoch read every stream once before any comes round again. So
 "N steps, resume, N more" gives the same parameters bit for bit as 2N in one
 go (same configs, same device setup).
 
@@ -60,10 +63,13 @@ from train import batch as B
 from train import dataset as ds
 from train import mcap_io, normalize, optim
 from train import step as step_lib
+from train.config import DataConfig
 from train.data import Loader
 
 CKPT_DIR = "checkpoints"
 METRICS = "metrics.jsonl"
+VAL_RESIDENT = 64      # validation streams interleaved at once
+VAL_SEED = 12345       # the validation loader's fixed seed
 # Fields that may change between a run and its resumption (they do not change what a step computes).
 RESUMABLE_CHANGES = ("train.steps", "train.eval_every", "train.eval_batches", "train.log_every",
                      "train.checkpoint_every", "train.keep_checkpoints", "train.nan_patience",
@@ -103,6 +109,48 @@ def segment_seed(seed: int, segment: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(segment)]).generate_state(1)[0])
 
 
+def streams_per_segment(ticks: list[int], samples: int, data: DataConfig) -> int:
+    """How many of the streams (with these tick counts) a segment of `samples` samples reads.
+
+    Enough that their samples (ticks, stretched by the decision repeats to about
+    ticks / (1 - decision_fraction)) fill the segment, at least resident_streams,
+    at most all of them.
+    """
+    per_stream = float(np.mean(ticks)) / (1.0 - data.decision_fraction)
+    want = int(np.ceil(samples / max(per_stream, 1.0)))
+    return int(min(len(ticks), max(want, data.resident_streams, 1)))
+
+
+def segment_streams(n: int, per_segment: int, seed: int, segment: int) -> list[int]:
+    """Indices (sorted) of the streams checkpoint segment `segment` reads, out of n.
+
+    Segment s takes positions [s m, (s+1) m) (m = per_segment) of the sequence
+    perm_0 ++ perm_1 ++ ... of seeded permutations of range(n): the segments that
+    span an epoch's n positions read every stream (as do any 2 ceil(n / m)
+    consecutive ones). A slice over an epoch boundary may name a stream twice (read once).
+    """
+    if not 1 <= per_segment <= n:
+        raise ConfigError(f"per_segment: expected 1..{n} streams, got {per_segment}")
+    lo, hi = segment * per_segment, (segment + 1) * per_segment
+    out: set[int] = set()
+    for epoch in range(lo // n, (hi - 1) // n + 1):
+        perm = np.random.default_rng(np.random.SeedSequence([int(seed), 1, epoch])).permutation(n)
+        a, b = max(lo - epoch * n, 0), min(hi - epoch * n, n)
+        out.update(int(i) for i in perm[a:b])
+    return sorted(out)
+
+
+def segment_loader(data_dir: str | Path, cfg: config_lib.RunConfig, micro_batch: int, segment_len: int,
+                   segment: int) -> Loader:
+    """The loader of training segment `segment` (segment_len micro-batches of micro_batch samples)."""
+    index = ds.load_index(data_dir)
+    ticks = [e["ticks"] for e in ds.select(index, "train")]
+    m = streams_per_segment(ticks, segment_len * micro_batch, cfg.data)
+    return Loader(data_dir, cfg.data, batch_size=micro_batch, split="train",
+                  seed=segment_seed(cfg.train.seed, segment),
+                  subset=segment_streams(len(ticks), m, cfg.train.seed, segment))
+
+
 def _config_changes(old: config_lib.RunConfig, new: config_lib.RunConfig) -> list[str]:
     lines = checkpoint.config_diff(config_lib.to_dict(old), config_lib.to_dict(new))
     return [ln for ln in lines if ln.split(":", 1)[0] not in RESUMABLE_CHANGES]
@@ -125,8 +173,7 @@ class _TrainBatches:
     def _open(self, segment: int) -> Loader:
         if self.loader is not None:
             self.loader.close()
-        return Loader(self.data_dir, self.cfg.data, batch_size=self.mb, split="train",
-                      seed=segment_seed(self.cfg.train.seed, segment))
+        return segment_loader(self.data_dir, self.cfg, self.mb, self.seg_len, segment)
 
     def next(self) -> dict:
         seg, pos = divmod(self.k, self.seg_len)
@@ -165,9 +212,14 @@ class McapSource:
         return _TrainBatches(self.data_dir, self.cfg, self.mb, self.seg_len, start)
 
     def val_batches(self, micro_batch: int, limit: int) -> Optional[list]:
+        # Every validation stream at once (up to VAL_RESIDENT), ticks drawn at random with a fixed
+        # seed: each pass sees the same samples, spread over the split rather than its first stream.
+        n = len(ds.select(self.index, "val"))
+        if not n:
+            return None
+        dcfg = dataclasses.replace(self.cfg.data, resident_streams=min(n, VAL_RESIDENT))
         try:
-            loader = Loader(self.data_dir, self.cfg.data, batch_size=micro_batch, split="val", epochs=1,
-                            shuffle=False)
+            loader = Loader(self.data_dir, dcfg, batch_size=micro_batch, split="val", epochs=1, seed=VAL_SEED)
         except DataError:
             return None
         out = []

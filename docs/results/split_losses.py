@@ -8,8 +8,8 @@ over the entries that carry its label (sum / weight over the pass, where the run
 record averages batch means); the gate adds its accuracy at p = 0.5 on positive and negative
 guard-ticks (tpr, tnr), the ROC AUC of its logits and the BCE of each stream. --fed also groups the
 train streams' gate BCE by when the run's loader fed them: in the checkpoint segment that ends at
-STEP, only in earlier segments, or never (train.loop.segment_seed: each segment of
-train.checkpoint_every steps opens a freshly seeded loader).
+STEP, only in earlier segments, or never (train.loop.segment_loader: each segment of
+train.checkpoint_every steps opens a freshly seeded loader over its slice of the streams).
 """
 from __future__ import annotations
 
@@ -28,7 +28,7 @@ from train import batch as B
 from train import loss as loss_lib
 from train import normalize
 from train.data import Loader
-from train.loop import segment_seed
+from train.loop import segment_loader
 
 
 def roc_auc(score: np.ndarray, label: np.ndarray) -> float:
@@ -49,7 +49,7 @@ def fed_streams(data: str, cfg, segments: int) -> list[Counter]:
     mb = cfg.train.batch_size // cfg.train.grad_accum
     for seg in range(segments):
         c: Counter = Counter()
-        with Loader(data, cfg.data, batch_size=mb, split="train", seed=segment_seed(cfg.train.seed, seg)) as ld:
+        with segment_loader(data, cfg, mb, per_seg, seg) as ld:
             for _ in range(per_seg):
                 c.update(ld.stream_ids[i] for i in next(ld)["stream"].tolist())
         out.append(c)
