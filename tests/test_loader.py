@@ -12,7 +12,7 @@ from arms_jax.plumbing.errors import DataError
 from train import dataset as ds
 from train import mcap_io
 from train.config import DataConfig
-from train.data import KIND_IDS, Loader
+from train.data import KIND_IDS, Loader, Visit, plan_visits
 from train.synthetic import synthetic_record
 
 N, T = 6, 40
@@ -105,14 +105,46 @@ def test_one_epoch_covers_every_train_tick_exactly_once(dset):
     assert {e["id"] for e in ds.select(index, "val")}.isdisjoint({s for s, _ in seen})
 
 
-def test_subset_reads_only_its_streams_and_keeps_split_indices(dset):
+def test_visit_plans_partition_each_epoch_and_spread_a_short_run():
+    ticks = [int(t) for t in np.random.default_rng(0).integers(30, 90, size=11)]
+    cfg = DataConfig(visit_ticks=16, decision_fraction=0.2)
+    plans = [plan_visits(ticks, 64, cfg, seed=5, segment=s) for s in range(60)]
+    assert plans == [plan_visits(ticks, 64, cfg, seed=5, segment=s) for s in range(60)]   # pure
+    assert plans != [plan_visits(ticks, 64, cfg, seed=6, segment=s) for s in range(60)]
+    chunks: dict = {}                     # (stream, epoch order) -> chunks read, over all segments
+    for plan in plans:
+        assert len({(v.stream, v.order_seed) for v in plan}) == len(plan)            # merged per stream
+        for v in plan:
+            chunks.setdefault((v.stream, v.order_seed, v.of), []).extend(v.chunks)
+    for (i, _, of), got in chunks.items():
+        assert of == -(-int(ticks[i] / 0.8) // 16) and len(got) == len(set(got))     # no slice read twice
+    per_stream = {}
+    for (i, _, of), got in chunks.items():
+        per_stream.setdefault(i, []).append(len(got) == of)
+    assert all(sum(full) >= 2 for full in per_stream.values())   # 60 segments: >= 2 whole epochs each
+    # A segment shorter than one stream still reads a slice of many streams.
+    short = plan_visits([1000] * 50, 2000, DataConfig(visit_ticks=100), seed=0, segment=0)
+    assert len({v.stream for v in short}) >= 15 and sum(len(v.chunks) for v in short) == 20
+
+
+def test_visits_read_exactly_their_slices(dset):
     train = ds.select(ds.load_index(dset), "train")
-    with Loader(dset, CFG, batch_size=16, epochs=1, subset=[1, 3]) as L:
-        seen = {(L.stream_ids[s], t) for b in L for s, t, v in zip(b["stream"], b["tick"], b["valid"]) if v}
-    assert seen == {(train[i]["id"], t) for i in (1, 3) for t in range(train[i]["ticks"])}
-    for bad in ([], [len(train)], [-1]):
-        with pytest.raises(DataError, match="subset"):
-            Loader(dset, CFG, batch_size=4, subset=bad)
+    parts = [Visit(1, 99, (0, 2), 3), Visit(3, 7, (1,), 2)]
+    with Loader(dset, CFG, batch_size=16, epochs=1, visits=parts) as L:
+        seen = [(L.stream_ids[s], t) for b in L for s, t, v in zip(b["stream"], b["tick"], b["valid"]) if v]
+    for v in parts:
+        order = np.random.default_rng(v.order_seed).permutation(train[v.stream]["ticks"])
+        want = np.concatenate([np.array_split(order, v.of)[c] for c in v.chunks])
+        assert sorted(t for sid, t in seen if sid == train[v.stream]["id"]) == sorted(want.tolist())
+    assert {sid for sid, _ in seen} == {train[1]["id"], train[3]["id"]}
+    # Every slice of a stream, over visits, is every tick once.
+    whole = [Visit(2, 3, (c,), 4) for c in range(4)]
+    with Loader(dset, CFG, batch_size=16, epochs=1, visits=whole) as L:
+        ticks = [t for b in L for t, v in zip(b["tick"], b["valid"]) if v]
+    assert sorted(ticks) == list(range(train[2]["ticks"]))
+    for bad in ([], [Visit(len(train), 0, (0,), 1)], [Visit(0, 0, (2,), 2)]):
+        with pytest.raises(DataError, match="visits"):
+            Loader(dset, CFG, batch_size=4, visits=bad)
 
 
 def _order(dset, cfg, seed, n=6):

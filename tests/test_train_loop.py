@@ -57,33 +57,6 @@ def test_cli_trains_end_to_end(data, tmp_path):
                       "--no-progress", *overrides]) == 1
 
 
-def test_consecutive_segments_cover_every_stream():
-    n, m = 37, 5
-    per = [loop.segment_streams(n, m, seed=3, segment=s) for s in range(40)]
-    assert all(len(p) <= m and all(0 <= i < n for i in p) for p in per)
-    for e in range(4):                               # the segments spanning epoch e read every stream
-        span = per[e * n // m:((e + 1) * n - 1) // m + 1]
-        assert set().union(*span) == set(range(n)), e
-    k = 2 * -(-n // m)                               # so does any 2 ceil(n/m) consecutive segments
-    for s0 in range(0, 40 - k):
-        assert set().union(*per[s0:s0 + k]) == set(range(n)), s0
-    assert per == [loop.segment_streams(n, m, seed=3, segment=s) for s in range(40)]  # pure
-    assert per != [loop.segment_streams(n, m, seed=4, segment=s) for s in range(40)]
-    assert loop.segment_streams(n, n, seed=3, segment=2) == list(range(n))
-    with pytest.raises(ConfigError, match="per_segment"):
-        loop.segment_streams(n, n + 1, seed=0, segment=0)
-
-
-def test_streams_per_segment_fills_the_segment():
-    from train.config import DataConfig
-    d = DataConfig(resident_streams=3)
-    assert loop.streams_per_segment([100] * 50, 1000, d) == 10
-    assert loop.streams_per_segment([100] * 50, 10, d) == 3          # at least the resident streams
-    assert loop.streams_per_segment([100] * 5, 10_000, d) == 5       # at most all of them
-    half = DataConfig(resident_streams=1, decision_fraction=0.5)     # repeats double a stream's samples
-    assert loop.streams_per_segment([100] * 50, 1000, half) == 5
-
-
 @pytest.fixture(scope="module")
 def straight(data, tmp_path_factory):
     """One uninterrupted 6-step run (eval every 3 steps): what every interrupted run must equal."""

@@ -66,6 +66,45 @@ def decision_repeats(is_decision: np.ndarray, fraction: float, rng: np.random.Ge
     return rng.permutation(order)
 
 
+@dataclasses.dataclass(frozen=True)
+class Visit:
+    """Part of one stream for a loader to read: slices `chunks` of the `of` near-equal slices of the
+    stream's tick order drawn with `order_seed` (a permutation, or `decision_repeats` of its ticks)."""
+    stream: int                 # index into the split's streams
+    order_seed: int
+    chunks: tuple[int, ...]
+    of: int
+
+
+def plan_visits(ticks: Sequence[int], samples: int, cfg: DataConfig, seed: int, segment: int) -> list[Visit]:
+    """The visits that fill segment `segment` (of `samples` samples each) of a run over streams of `ticks`.
+
+    Each stream's epoch-e tick order (seeded by seed, e, stream) is cut into ceil(its samples /
+    `cfg.visit_ticks`) slices; the slices of all streams form one epoch's units, in a seeded
+    order per epoch, and segment s takes the next units of that sequence (as many as its
+    samples fill). So a short run reads a little of every stream rather than all of a few, and
+    the segments of an epoch read every tick once (repeats as `decision_repeats` adds them).
+    Units of one stream and epoch in a segment merge into one visit; visits come in sequence order.
+    """
+    if not ticks:
+        raise DataError("plan_visits: no streams")
+    per = np.asarray(ticks, np.float64) / (1.0 - cfg.decision_fraction)   # samples per stream per epoch
+    of = np.maximum(1, np.ceil(per / cfg.visit_ticks)).astype(int)
+    owner = np.repeat(np.arange(len(ticks)), of)
+    chunk = np.concatenate([np.arange(c) for c in of])
+    U = len(owner)
+    per_unit = per.sum() / U
+    m = max(1, int(np.ceil(samples / per_unit)))
+    lo, hi = segment * m, (segment + 1) * m
+    groups: dict[tuple[int, int], list[int]] = {}
+    for epoch in range(lo // U, (hi - 1) // U + 1):
+        perm = np.random.default_rng(np.random.SeedSequence([int(seed), 1, epoch])).permutation(U)
+        for u in perm[max(lo - epoch * U, 0):min(hi - epoch * U, U)]:
+            groups.setdefault((epoch, int(owner[u])), []).append(int(chunk[u]))
+    return [Visit(i, int(np.random.SeedSequence([int(seed), 2, e, i]).generate_state(1)[0]), tuple(sorted(cs)),
+                  int(of[i])) for (e, i), cs in groups.items()]
+
+
 # ---------------------------------------------------------------- text encoding
 
 def _byte_encode(text: str, max_len: int) -> tuple[np.ndarray, np.ndarray]:
@@ -189,13 +228,13 @@ class Loader:
     Otherwise slot 0 holds the latest foreground instruction issued at or before t and
     slots 1.. the newest guard / recall instructions in issue order.
 
-    subset: indices into the split's streams (`stream_ids`) to read, instead of all of
-    them (the `stream` field still indexes the whole split).
+    visits: read these parts of streams (`plan_visits`), in this order, instead of every tick of
+    every stream in a seeded order (each further epoch reads them again).
     """
 
     def __init__(self, dataset_dir: str | Path, cfg: DataConfig, *, batch_size: int, split: Optional[str] = "train",
                  seed: int = 0, epochs: Optional[int] = None, shuffle: bool = True,
-                 strict: Optional[bool] = None, subset: Optional[Sequence[int]] = None):
+                 strict: Optional[bool] = None, visits: Optional[Sequence[Visit]] = None):
         self.dir = Path(dataset_dir)
         self.cfg, self.batch_size, self.seed = cfg, int(batch_size), int(seed)
         self.epochs, self.shuffle = epochs, shuffle
@@ -207,11 +246,13 @@ class Loader:
         if not self.entries:
             raise DataError(f"{self.dir / ds.INDEX_NAME}: no streams in split {split!r}")
         self.stream_ids = [e["id"] for e in self.entries]
-        self.subset = sorted(set(int(i) for i in subset)) if subset is not None else list(range(len(self.entries)))
-        bad = [i for i in self.subset if not 0 <= i < len(self.entries)]
-        if bad or not self.subset:
-            raise DataError(f"subset: expected indices into the {len(self.entries)} streams of split {split!r}, "
-                            f"got {list(subset) if subset is not None else None}")
+        self.visits = None if visits is None else list(visits)
+        if self.visits is not None:
+            bad = [v for v in self.visits if not 0 <= v.stream < len(self.entries) or v.of < 1
+                   or not v.chunks or not all(0 <= c < v.of for c in v.chunks)]
+            if bad or not self.visits:
+                raise DataError(f"visits: expected visits of the {len(self.entries)} streams of split {split!r} "
+                                f"with chunks in 0..of-1, got {bad[:3] if bad else 'none'}")
         ref = self.entries[0]
         self.image_shape = (int(ref["height"]), int(ref["width"]), 3)
         self.label_specs = {n: (tuple(s["shape"]), s["dtype"]) for n, s in sorted(ref["labels"].items())}
@@ -301,22 +342,41 @@ class Loader:
         except DataError as err:
             return i, err  # reported by the sampler, in order
 
-    def _streams_of_epoch(self) -> Iterator[_Stream]:
-        """Good streams of one epoch in (seeded) order; shards are read one ahead."""
-        good = [i for i in self.subset if self.entries[i]["id"] not in self.bad_shards]
-        if not good:
+    def _streams_of_epoch(self) -> Iterator[tuple[_Stream, Optional[Visit]]]:
+        """Good streams of one epoch in (seeded) order, each with its visit (None: all its ticks);
+        shards are read one ahead."""
+        if self.visits is not None:
+            plan = [(v.stream, v) for v in self.visits]
+        else:
+            order = self._rng.permutation(len(self.entries)) if self.shuffle else range(len(self.entries))
+            plan = [(int(i), None) for i in order]
+        plan = [(i, v) for i, v in plan if self.entries[i]["id"] not in self.bad_shards]
+        if not plan:
             raise DataError(f"{self.dir}: no readable streams left ({self.skipped} bad shards skipped)")
-        order = [good[j] for j in self._rng.permutation(len(good))] if self.shuffle else good
         pending = collections.deque()
         ahead = max(1, min(2, self.cfg.resident_streams))
-        for i in order:
-            pending.append(self._reader.submit(self._load, i))
+        for i, v in plan:
+            pending.append((self._reader.submit(self._load, i), v))
             if len(pending) > ahead:
-                yield from self._take(pending.popleft())
+                yield from self._take(*pending.popleft())
         while pending:
-            yield from self._take(pending.popleft())
+            yield from self._take(*pending.popleft())
 
-    def _take(self, fut: cf.Future) -> Iterator[_Stream]:
+    def _ticks(self, s: _Stream, visit: Optional[Visit]) -> np.ndarray:
+        """The order in which one visit of a stream serves its ticks."""
+        rng = self._rng if visit is None else np.random.default_rng(visit.order_seed)
+        if not self.shuffle:
+            order = np.arange(s.ticks)
+        elif self.cfg.decision_fraction > 0:
+            order = decision_repeats(decision_ticks(s.labels["arm_mode"]), self.cfg.decision_fraction, rng)
+        else:
+            order = rng.permutation(s.ticks)
+        if visit is None:
+            return order
+        parts = np.array_split(order, visit.of)
+        return np.concatenate([parts[c] for c in visit.chunks])
+
+    def _take(self, fut: cf.Future, visit: Optional[Visit]) -> Iterator[tuple[_Stream, Optional[Visit]]]:
         i, s = fut.result()
         if isinstance(s, DataError):
             if self.strict:
@@ -325,7 +385,7 @@ class Loader:
             self.skipped += 1
             warnings.warn(f"skipping bad shard ({self.skipped} so far): {s}", RuntimeWarning, stacklevel=3)
             return
-        yield s
+        yield s, visit
 
     def _samples(self) -> Iterator[tuple[_Stream, int]]:
         """(stream, tick) pairs: interleaved across resident streams, through the shuffle buffer."""
@@ -336,17 +396,12 @@ class Loader:
             size = self.cfg.shuffle_buffer if self.shuffle else 0
             while True:
                 while len(active) < self.cfg.resident_streams:
-                    s = next(streams, None)
-                    if s is None:
+                    got = next(streams, None)
+                    if got is None:
                         break
-                    if not self.shuffle:
-                        ticks = np.arange(s.ticks)
-                    elif self.cfg.decision_fraction > 0:
-                        ticks = decision_repeats(decision_ticks(s.labels["arm_mode"]), self.cfg.decision_fraction,
-                                                 self._rng)
-                    else:
-                        ticks = self._rng.permutation(s.ticks)
-                    active.append([s, ticks, 0])
+                    ticks = self._ticks(*got)
+                    if len(ticks):
+                        active.append([got[0], ticks, 0])
                 if not active:
                     break
                 k = int(self._rng.integers(len(active))) if self.shuffle else 0

@@ -16,9 +16,10 @@ Exact resume. Micro-batch k's data and PRNG key are pure functions of
 (train.seed, k): the loader is restarted with a seed derived from the segment
 index at every checkpoint_every boundary and, on resume, fast-forwarded to the
 position inside the segment; the step's key is fold_in(seed key, k). A segment
-reads the next slice of one seeded sequence of epoch orders over the training
-streams (`segment_streams`), about as many streams as its samples fill, so
-the segments of an epoch read every stream once before any comes round again. So
+reads the next slices of one seeded sequence of epochs over the training
+streams' ticks (`train.data.plan_visits`: `data.visit_ticks` of a stream at a
+time), so even a short run reads some of every stream, and the segments of an
+epoch read every tick once. So
 "N steps, resume, N more" gives the same parameters bit for bit as 2N in one
 go (same configs, same device setup).
 
@@ -63,8 +64,7 @@ from train import batch as B
 from train import dataset as ds
 from train import mcap_io, normalize, optim
 from train import step as step_lib
-from train.config import DataConfig
-from train.data import Loader
+from train.data import Loader, plan_visits
 
 CKPT_DIR = "checkpoints"
 METRICS = "metrics.jsonl"
@@ -109,46 +109,14 @@ def segment_seed(seed: int, segment: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(segment)]).generate_state(1)[0])
 
 
-def streams_per_segment(ticks: list[int], samples: int, data: DataConfig) -> int:
-    """How many of the streams (with these tick counts) a segment of `samples` samples reads.
-
-    Enough that their samples (ticks, stretched by the decision repeats to about
-    ticks / (1 - decision_fraction)) fill the segment, at least resident_streams,
-    at most all of them.
-    """
-    per_stream = float(np.mean(ticks)) / (1.0 - data.decision_fraction)
-    want = int(np.ceil(samples / max(per_stream, 1.0)))
-    return int(min(len(ticks), max(want, data.resident_streams, 1)))
-
-
-def segment_streams(n: int, per_segment: int, seed: int, segment: int) -> list[int]:
-    """Indices (sorted) of the streams checkpoint segment `segment` reads, out of n.
-
-    Segment s takes positions [s m, (s+1) m) (m = per_segment) of the sequence
-    perm_0 ++ perm_1 ++ ... of seeded permutations of range(n): the segments that
-    span an epoch's n positions read every stream (as do any 2 ceil(n / m)
-    consecutive ones). A slice over an epoch boundary may name a stream twice (read once).
-    """
-    if not 1 <= per_segment <= n:
-        raise ConfigError(f"per_segment: expected 1..{n} streams, got {per_segment}")
-    lo, hi = segment * per_segment, (segment + 1) * per_segment
-    out: set[int] = set()
-    for epoch in range(lo // n, (hi - 1) // n + 1):
-        perm = np.random.default_rng(np.random.SeedSequence([int(seed), 1, epoch])).permutation(n)
-        a, b = max(lo - epoch * n, 0), min(hi - epoch * n, n)
-        out.update(int(i) for i in perm[a:b])
-    return sorted(out)
-
-
 def segment_loader(data_dir: str | Path, cfg: config_lib.RunConfig, micro_batch: int, segment_len: int,
                    segment: int) -> Loader:
-    """The loader of training segment `segment` (segment_len micro-batches of micro_batch samples)."""
-    index = ds.load_index(data_dir)
-    ticks = [e["ticks"] for e in ds.select(index, "train")]
-    m = streams_per_segment(ticks, segment_len * micro_batch, cfg.data)
+    """The loader of training segment `segment` (segment_len micro-batches of micro_batch samples):
+    its share of the training streams (train.data.plan_visits), in a loader seeded for the segment."""
+    ticks = [e["ticks"] for e in ds.select(ds.load_index(data_dir), "train")]
+    visits = plan_visits(ticks, segment_len * micro_batch, cfg.data, cfg.train.seed, segment)
     return Loader(data_dir, cfg.data, batch_size=micro_batch, split="train",
-                  seed=segment_seed(cfg.train.seed, segment),
-                  subset=segment_streams(len(ticks), m, cfg.train.seed, segment))
+                  seed=segment_seed(cfg.train.seed, segment), visits=visits)
 
 
 def _config_changes(old: config_lib.RunConfig, new: config_lib.RunConfig) -> list[str]:
