@@ -226,6 +226,27 @@ def test_padding_samples_change_nothing(setup):
         np.testing.assert_allclose(m1[t], m0[t], rtol=1e-6, err_msg=t)
 
 
+def test_validation_pools_each_term_over_batches(setup):
+    """Two batches pooled (the run loop's validation record) equal the terms of their concatenation,
+    for every term without flow noise; a mean of the two batch means would not."""
+    t, bs = setup["tables"], setup["batches"]
+    f = jax.jit(lambda b: loss_lib.batch_terms(setup["params"], t, jax.random.PRNGKey(3), b, setup["stats"], 0.0))
+    first = jax.device_get(f(bs[0]))
+    # a second batch with fewer weighted entries (padding samples): there batch means and pooling differ
+    b1, b2 = bs[0], {k: (dict(v) if isinstance(v, dict) else v.copy()) for k, v in bs[1].items()}
+    b2["valid"][1:] = False
+    both = jax.tree.map(lambda x, y: np.concatenate([x, y]), b1, b2)
+    parts = [first, jax.device_get(f(b2))]
+    summed = {k: tuple(np.float64(a) + np.float64(b) for a, b in zip(parts[0][k], parts[1][k])) for k in parts[0]}
+    pooled, whole = loss_lib.pooled(summed, setup["weights"]), loss_lib.pooled(jax.device_get(f(both)),
+                                                                                setup["weights"])
+    for k in loss_lib.TERMS:
+        if k != "flow":
+            np.testing.assert_allclose(pooled[k], whole[k], rtol=1e-5, err_msg=k)
+    means = [float(p["gate"][0] / max(p["gate"][1], 1.0)) for p in parts]
+    assert abs(np.mean(means) - whole["gate"]) > 1e-6
+
+
 def test_actions_are_quantile_normalised(setup):
     """Mapping raw actions and their statistics through the same affine map leaves the loss unchanged;
     changing only the stats changes the flow term."""

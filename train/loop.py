@@ -62,6 +62,7 @@ from arms_jax.plumbing.progress import bar
 from arms_jax.plumbing.rundir import atomic_write_json, atomic_write_text
 from train import batch as B
 from train import dataset as ds
+from train import loss as loss_lib
 from train import mcap_io, normalize, optim
 from train import step as step_lib
 from train.data import Loader, plan_visits
@@ -206,13 +207,15 @@ def validate_params(steps: step_lib.Steps, params: Any, source: Any, cfg: config
     if not batches:
         return None
     key = jax.random.PRNGKey(cfg.train.seed + 1)  # the same flow noise every pass: comparable curves
-    sums: dict[str, float] = {}
+    sums: dict[str, np.ndarray] = {}
+    n = 0.0
     for batch in batches:
         out = jax.device_get(steps.evaluate(params, step_lib.put_batch(batch, steps.mesh), norm, key))
+        n += float(out.pop("samples"))
         for k, v in out.items():
-            sums[k] = sums.get(k, 0.0) + float(v)
-    n = sums.pop("samples", 0.0)
-    return {k: v / n for k, v in sums.items()} if n else None
+            sums[k] = sums.get(k, 0.0) + np.asarray(v, np.float64)
+    # each term pooled over every entry that carries its label (not a mean of batch means)
+    return {k: float(v) for k, v in loss_lib.pooled(sums, loss_lib.weights_of(cfg.train)).items()} if n else None
 
 
 # ----------------------------------------------------------------------------- the run

@@ -106,23 +106,29 @@ def sample_terms(params: dict, tables: B.Tables, key: jax.Array, s: dict,
     return {t: tuple(jnp.asarray(v, jnp.float32) for v in out.get(t, (zero, zero))) for t in TERMS}
 
 
-def batch_loss(params: dict, tables: B.Tables, weights: Mapping[str, float], key: jax.Array,
-               batch: dict, norm: Mapping[str, Any], dropout: float) -> tuple[jax.Array, dict]:
-    """Batched loader arrays (leading axis B) -> (total loss [], metrics {term: mean, "total"}).
+def batch_terms(params: dict, tables: B.Tables, key: jax.Array, batch: dict, norm: Mapping[str, Any],
+                dropout: float) -> dict[str, tuple[jax.Array, jax.Array]]:
+    """Batched loader arrays (leading axis B) -> {term: (summed loss [], summed weight [])} over the batch.
 
     `norm`: {"action", ...} NormStats (arrays); one PRNG key per sample is split from `key`.
     The frozen leaves (train.batch.FROZEN) get no gradient.
     """
     params = {k: (jax.lax.stop_gradient(v) if k in B.FROZEN else v) for k, v in params.items()}
-    n = batch["valid"].shape[0]
-    keys = jax.random.split(key, n)
+    keys = jax.random.split(key, batch["valid"].shape[0])
     fn = lambda k, s: sample_terms(params, tables, k, B.normalize_sample(s, norm), dropout)  # noqa: E731
     terms = jax.vmap(fn)(keys, batch)
-    metrics, total = {}, jnp.zeros((), jnp.float32)
-    for t in TERMS:
-        loss_sum, w_sum = terms[t]
-        mean = loss_sum.sum() / jnp.maximum(w_sum.sum(), 1.0)
-        metrics[t] = mean
-        total = total + weights[t] * mean
-    metrics["total"] = total
-    return total, metrics
+    return {t: (terms[t][0].sum(), terms[t][1].sum()) for t in TERMS}
+
+
+def pooled(sums: Mapping[str, tuple[Any, Any]], weights: Mapping[str, float]) -> dict:
+    """{term: (loss sum, weight sum)} -> {term: sum / weight (0 without weight), "total": weighted sum}."""
+    metrics = {t: sums[t][0] / jnp.maximum(sums[t][1], 1.0) for t in TERMS}
+    metrics["total"] = sum(weights[t] * metrics[t] for t in TERMS)
+    return metrics
+
+
+def batch_loss(params: dict, tables: B.Tables, weights: Mapping[str, float], key: jax.Array,
+               batch: dict, norm: Mapping[str, Any], dropout: float) -> tuple[jax.Array, dict]:
+    """Batched loader arrays (leading axis B) -> (total loss [], metrics {term: mean, "total"}); see batch_terms."""
+    metrics = pooled(batch_terms(params, tables, key, batch, norm, dropout), weights)
+    return metrics["total"], metrics

@@ -107,7 +107,8 @@ def _select(ok: jax.Array, new: Any, old: Any) -> Any:
 @dataclasses.dataclass(frozen=True)
 class Steps:
     """The compiled functions: train(state, batch, norm) -> (state, metrics);
-    evaluate(params, batch, norm, key) -> metrics (sums weighted by valid samples, for averaging)."""
+    evaluate(params, batch, norm, key) -> {term: (loss sum, weight sum)} and "samples" (for pooling
+    over batches: train.loss.pooled)."""
     train: Callable
     evaluate: Callable
     mesh: Mesh
@@ -154,9 +155,8 @@ def make_steps(mcfg: ModelConfig, tcfg: Any, tables: B.Tables, mesh: Mesh, state
         return new, metrics
 
     def evaluate(params: Any, batch: dict, norm: dict, key: jax.Array) -> dict:
-        _, metrics = loss_lib.batch_loss(params, tables, weights, key, batch, norm, 0.0)
-        n = batch["valid"].astype(jnp.float32).sum()
-        return {k: v * n for k, v in metrics.items()} | {"samples": n}
+        return loss_lib.batch_terms(params, tables, key, batch, norm, 0.0) | {
+            "samples": batch["valid"].astype(jnp.float32).sum()}
 
     train_j = jax.jit(train, in_shardings=(s_shard, d_shard, rep), out_shardings=(s_shard, rep),
                       donate_argnums=(0,))
