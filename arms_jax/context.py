@@ -149,8 +149,14 @@ def build(segments: Sequence[Segment], ablate: Any = (), width: Optional[int] = 
     return Context(**{k: jnp.concatenate([p[k] for p in parts]) for k in parts[0]})
 
 
-def policy_ablation(memory_mode: str, embodied_state: bool) -> tuple[int, ...]:
-    """Segment kinds a policy config removes: the memory sentence in mode `none`, the state sentence
-    when the embodied-state head is off."""
-    memory_lib.check_mode(memory_mode)
-    return tuple(k for k, off in ((SEG_MEMORY, memory_mode == "none"), (SEG_STATE, not embodied_state)) if off)
+def policy_ablation(memory_mode: Any, embodied_state: Any) -> Any:
+    """Segment kinds a policy removes: the memory sentence in mode `none`, the state sentence when the
+    embodied-state head is off. A mode name and a Python bool give a static tuple of kinds; a mode code
+    (memory.MODES index) or a bool array, possibly traced, give the `build` drop mask bool[NUM_SEG]."""
+    if isinstance(memory_mode, str) and isinstance(embodied_state, bool):
+        memory_lib.check_mode(memory_mode)
+        return tuple(k for k, off in ((SEG_MEMORY, memory_mode == "none"), (SEG_STATE, not embodied_state))
+                     if off)
+    no_memory = memory_lib.mode_code(memory_mode) == memory_lib.NONE
+    return jnp.zeros((NUM_SEG,), bool).at[SEG_MEMORY].set(no_memory).at[SEG_STATE].set(
+        ~jnp.asarray(embodied_state, bool))

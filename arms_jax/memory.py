@@ -16,7 +16,8 @@ classes, A = 3 arm keys: left, right, unknown):
     n_writes, n_rejected scalars
 
 Nothing grows with the stream: `write` is O(K + V*C*A) and jit/vmap/scan-able
-(no Python branching on traced values; the mode is static pytree metadata).
+(no Python branching on traced values). The mode is data (an int32 code), so
+memories of every mode share one treedef and one compiled program.
 
 Consolidation (MemoryVLA-style): when every raw slot is taken, the most
 similar *adjacent* pair (neighbours in write order; similarity = same verb >
@@ -28,7 +29,8 @@ last-known identity. Pinned entries (the answer of a pending recall, see
 the summary directly. So `raw count + summary count == accepted writes`, and
 per (verb, class, arm) the counts are exact.
 
-Ablation modes (the paper's §4.3), fixed at `init`:
+Ablation modes (the paper's §4.3), set at `init` (`mode`: a name or a traced code
+`MODES.index(name)`):
   full               everything above
   none               nothing is stored; retrieval never finds anything
   no_agent_tags      arm and tick dropped (arm = -1, t = -1, arm-restricted
@@ -88,7 +90,7 @@ class Memory:
     summary: Summary
     n_writes: jax.Array
     n_rejected: jax.Array
-    mode: str = "full"
+    mode: jax.Array          # int32[]: index into MODES (data, so every mode shares one program)
 
     @property
     def capacity(self) -> int:
@@ -135,9 +137,12 @@ class Recall:
 
 
 Summary = _dataclass_pytree(Summary)
-Memory = _dataclass_pytree(Memory, meta=("mode",))
+Memory = _dataclass_pytree(Memory)
 Query = _dataclass_pytree(Query)
 Recall = _dataclass_pytree(Recall)
+
+
+FULL, NONE, NO_AGENT_TAGS, NO_TEMPORAL_ORDER = range(len(MODES))  # mode codes
 
 
 def check_mode(mode: str) -> str:
@@ -147,9 +152,17 @@ def check_mode(mode: str) -> str:
     return mode
 
 
-def init(capacity: int, num_verbs: int, num_classes: int, mode: str = "full") -> Memory:
-    """An empty memory of `capacity` raw entries over `num_verbs` x `num_classes`."""
-    check_mode(mode)
+def mode_code(mode: Any) -> jax.Array:
+    """int32[...] code of a mode: a name (checked) or an array of codes (possibly traced) as is."""
+    if isinstance(mode, str):
+        return jnp.asarray(MODES.index(check_mode(mode)), _I32)
+    return jnp.asarray(mode, _I32)
+
+
+def init(capacity: int, num_verbs: int, num_classes: int, mode: Any = "full") -> Memory:
+    """An empty memory of `capacity` raw entries over `num_verbs` x `num_classes`; `mode` a name
+    of MODES or its int32[] code (traced: one program for every mode)."""
+    code = mode_code(mode)
     for name, v in (("policy.memory_capacity", capacity), ("memory num_verbs", num_verbs),
                     ("memory num_classes", num_classes)):
         if not isinstance(v, int) or isinstance(v, bool) or v < 1:
@@ -162,7 +175,7 @@ def init(capacity: int, num_verbs: int, num_classes: int, mode: str = "full") ->
         writes=jnp.zeros(cube, _I32),
         summary=Summary(count=jnp.zeros(cube, _I32), t_first=neg(cube), t_last=neg(cube),
                         order_first=neg(cube), order_last=neg(cube), last_obj=neg(cube)),
-        n_writes=jnp.zeros((), _I32), n_rejected=jnp.zeros((), _I32), mode=mode)
+        n_writes=jnp.zeros((), _I32), n_rejected=jnp.zeros((), _I32), mode=code)
 
 
 def query(verb: Any, obj_class: Any = -1, arm: Any = -1, k: Any = -1, from_last: Any = False,
@@ -239,38 +252,31 @@ def write(mem: Memory, verb: Any, arm: Any, obj_id: Any, obj_class: Any, t: Any,
     A write with verb/class out of range or arm not in {0, 1} is rejected (counted
     in `n_rejected`), since a jitted function cannot raise.
     """
-    if mem.mode == "none":
-        return mem
     num_verbs, num_classes, _ = mem.writes.shape
     verb, arm, obj_id, obj_class, t = (jnp.asarray(x, _I32) for x in (verb, arm, obj_id, obj_class, t))
+    # the mode is data: every mode computes the same ops and selects (mode none: nothing is written)
+    no_tags, no_order = mem.mode == NO_AGENT_TAGS, mem.mode == NO_TEMPORAL_ORDER
+    enable = jnp.asarray(enable, bool) & (mem.mode != NONE)
     in_range = (verb >= 0) & (verb < num_verbs) & (obj_class >= 0) & (obj_class < num_classes) & \
                ((arm == LEFT) | (arm == RIGHT))
-    ok = jnp.asarray(enable, bool) & in_range
+    ok = enable & in_range
     verb, obj_class = jnp.clip(verb, 0, num_verbs - 1), jnp.clip(obj_class, 0, num_classes - 1)
-    no_tags, no_order = mem.mode == "no_agent_tags", mem.mode == "no_temporal_order"
 
-    arm = jnp.full((), UNKNOWN_ARM, _I32) if no_tags else arm
+    arm = jnp.where(no_tags, UNKNOWN_ARM, arm)
     akey = _arm_key(arm)
     ordinal = jnp.stack([_count(mem.writes, jnp.where(kind & ORD_VERB, verb, -1),
                                 jnp.where(kind & ORD_CLASS, obj_class, -1), jnp.where(kind & ORD_ARM, akey, -1))
                          for kind in range(NUM_ORD)]).astype(_I32)  # earlier writes sharing the kind's fields
-    if no_tags:  # an arm-restricted rank would tell the arm
-        ordinal = jnp.where((jnp.arange(NUM_ORD) & ORD_ARM) > 0, -1, ordinal)
-    if no_order:
-        ordinal = jnp.full((NUM_ORD,), -1, _I32)
-    unknown = jnp.full((), -1, _I32)
+    # no agent tags: an arm-restricted rank would tell the arm; no temporal order: no rank at all
+    ordinal = jnp.where(no_order | (no_tags & ((jnp.arange(NUM_ORD) & ORD_ARM) > 0)), -1, ordinal)
     new = dict(verb=verb, arm=arm, obj_id=obj_id, obj_class=obj_class,
-               t=unknown if (no_tags or no_order) else t,
-               order=unknown if no_order else mem.n_writes)
+               t=jnp.where(no_tags | no_order, -1, t), order=jnp.where(no_order, -1, mem.n_writes))
 
     free = ~mem.valid
     has_free = free.any()
-    if no_order:  # a pseudo-random free slot, so slot positions carry no order
-        n_free = free.sum()
-        r = _scramble(mem.n_writes) % jnp.maximum(n_free, 1)
-        free_slot = jnp.argmax(free & (jnp.cumsum(free) == r + 1))
-    else:
-        free_slot = jnp.argmax(free)
+    # no temporal order: a pseudo-random free slot, so slot positions carry no order
+    r = _scramble(mem.n_writes) % jnp.maximum(free.sum(), 1)
+    free_slot = jnp.where(no_order, jnp.argmax(free & (jnp.cumsum(free) == r + 1)), jnp.argmax(free))
     evict, can_evict = _merge_choice(mem, new)
     slot = jnp.where(has_free, free_slot, evict)
     # Every update below is gated by `ok` itself (cheaper than selecting the whole tree at the end).
@@ -287,7 +293,7 @@ def write(mem: Memory, verb: Any, arm: Any, obj_id: Any, obj_class: Any, t: Any,
         mem, **{name: put(getattr(mem, name), new[name]) for name in _ENTRY},
         ordinal=put(mem.ordinal, ordinal), valid=put(mem.valid, True), pinned=put(mem.pinned, False),
         writes=mem.writes.at[verb, obj_class, akey].add(ok.astype(_I32)), summary=summary,
-        n_writes=mem.n_writes + ok, n_rejected=mem.n_rejected + (jnp.asarray(enable, bool) & ~in_range))
+        n_writes=mem.n_writes + ok, n_rejected=mem.n_rejected + (enable & ~in_range))
 
 
 def _count(writes: jax.Array, verb: jax.Array, obj_class: jax.Array, akey: jax.Array) -> jax.Array:

@@ -32,13 +32,15 @@ One tick:
 
 `info` holds every module's readout each tick (gate, state head, memory retrieval,
 last decision logits, wake reasons), so the Probe protocol can read them without
-executing (`probe`). Ablations come from PolicyConfig: memory_mode, embodied_state,
-hard_interrupt, backbone_stride. The rollout helpers live in arms_jax.policy_rollout.
+executing (`probe`). The ablations (memory_mode, embodied_state, hard_interrupt,
+backbone_stride) are data, `Switches` in the state: `init_state` takes them from the
+PolicyConfig unless given, so every setting runs one compiled program (a switched-off
+module still runs and is masked). The rollout helpers live in arms_jax.policy_rollout.
 """
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, Optional
 
 import jax
 import jax.numpy as jnp
@@ -61,10 +63,43 @@ EXECUTORS = ("skill", "flow")
 
 
 @dataclasses.dataclass(frozen=True)
+class Switches:
+    """The ablation switches of one env as data (batched: leading axis on every leaf).
+
+    memory_mode i32[] (index into memory.MODES; the memory holds the same code as its `mode`),
+    embodied_state bool[], hard_interrupt bool[], backbone_stride i32[] (0 = event-driven).
+    """
+    memory_mode: jax.Array
+    embodied_state: jax.Array
+    hard_interrupt: jax.Array
+    backbone_stride: jax.Array
+
+    @classmethod
+    def of(cls, pc: PolicyConfig) -> "Switches":
+        """The switches a PolicyConfig names (its fields of the same names)."""
+        return cls(memory_mode=memory_lib.mode_code(pc.memory_mode), embodied_state=jnp.asarray(pc.embodied_state),
+                   hard_interrupt=jnp.asarray(pc.hard_interrupt),
+                   backbone_stride=jnp.asarray(pc.backbone_stride, jnp.int32))
+
+
+jax.tree_util.register_dataclass(Switches, data_fields=[f.name for f in dataclasses.fields(Switches)],
+                                 meta_fields=[])
+SWITCHED = tuple(f.name for f in dataclasses.fields(Switches))   # the PolicyConfig fields that are data
+
+
+def canonical_config(pc: PolicyConfig) -> PolicyConfig:
+    """`pc` with the switched fields at their defaults: configs that differ only in switches map to one
+    Policy (hence one compiled program); pass `Switches.of(pc)` to `init_state` for the setting."""
+    default = PolicyConfig()
+    return dataclasses.replace(pc, **{k: getattr(default, k) for k in SWITCHED})
+
+
+@dataclasses.dataclass(frozen=True)
 class PolicyState:
     """Everything the policy carries between ticks (one env; batched: leading axis on every leaf).
 
-    memory: memory.Memory. gate_on bool[N] last gate outputs; collision bool[] last collision flag.
+    memory: memory.Memory. switches: Switches (the ablations, data). gate_on bool[N] last gate outputs;
+    collision bool[] last collision flag.
     Per arm [2]: arm_open (has a latched task), arm_slot / arm_uid / arm_dest (its target; -1 none),
     arm_mode (last decided mode), arm_hold (withheld), forced_hold (stopped by a hard interrupt),
     ran_out (its work ended last tick), idle_ticks (ticks without a task since the backbone last
@@ -77,6 +112,7 @@ class PolicyState:
     decision: last backbone readout {"mode" [2,3], "slot" [2,S+1], "dest" [2,3]} logits.
     """
     memory: memory_lib.Memory
+    switches: Switches
     gate_on: jax.Array
     collision: jax.Array
     arm_open: jax.Array
@@ -168,16 +204,18 @@ class Policy:
         return {"model": arms_model.init(k1, self.model_cfg), "decision": decision.init(k2, self.model_cfg),
                 "action_q01": -jnp.ones((14,), jnp.float32), "action_q99": jnp.ones((14,), jnp.float32)}
 
-    def init_state(self, key: jax.Array, home14: Any) -> PolicyState:
-        """Both arms idle holding `home14` [14], empty memory, no calls yet."""
+    def init_state(self, key: jax.Array, home14: Any, switches: Optional[Switches] = None) -> PolicyState:
+        """Both arms idle holding `home14` [14], empty memory, no calls yet; the ablations are `switches`
+        (unbatched scalars; default: `Switches.of(policy_cfg)`)."""
         pc, mc = self.policy_cfg, self.model_cfg
+        sw = Switches.of(pc) if switches is None else switches
         home14 = jnp.asarray(home14, jnp.float32)
         z2 = lambda v, d=jnp.int32: jnp.full((NUM_ARMS,), v, d)  # noqa: E731
         s = self.num_slots
         return PolicyState(
             memory=memory_lib.init(pc.memory_capacity, len(oracle.VERB_OF_DEST), len(objects.CLASS_NAMES),
-                                   pc.memory_mode),
-            gate_on=jnp.zeros((NUM_INSTR,), bool), collision=jnp.zeros((), bool),
+                                   sw.memory_mode),
+            switches=sw, gate_on=jnp.zeros((NUM_INSTR,), bool), collision=jnp.zeros((), bool),
             arm_open=z2(False, bool), arm_slot=z2(-1), arm_uid=z2(-1), arm_dest=z2(-1), arm_mode=z2(WITHHOLD),
             arm_hold=z2(False, bool), forced_hold=z2(False, bool), ran_out=z2(False, bool), idle_ticks=z2(0),
             echo=jnp.zeros((), bool), idle_asks=jnp.int32(0), cmd_id=z2(0),
@@ -217,19 +255,18 @@ class Policy:
             on = jnp.where(t.use_gate, t.trigger & guard, on)
         fire = on & ~ps.gate_on
 
-        # embodied-state head (w/o embodied-state: not run)
-        if pc.embodied_state:
-            st = arms_model.state_logits(mp, mc, vis, vmask, obs.proprio)
-            prim_logits, coll_logit = st["primitive"], st["collision"]
-            primitive = jnp.argmax(prim_logits, -1).astype(jnp.int32)
-            collision = coll_logit > 0.0
-            if t is not None:
-                primitive = jnp.where(t.use_state, t.primitive, primitive)
-                collision = jnp.where(t.use_state, t.collision, collision)
-        else:
-            prim_logits = jnp.zeros((NUM_ARMS, len(heads.PRIMITIVES)))
-            coll_logit = jnp.zeros(())
-            primitive, collision = jnp.zeros((NUM_ARMS,), jnp.int32), jnp.zeros((), bool)
+        # embodied-state head; switched off (w/o embodied-state) it still runs and every output is zero
+        sw = ps.switches
+        st = arms_model.state_logits(mp, mc, vis, vmask, obs.proprio)
+        prim_logits, coll_logit = st["primitive"], st["collision"]
+        primitive = jnp.argmax(prim_logits, -1).astype(jnp.int32)
+        collision = coll_logit > 0.0
+        if t is not None:
+            primitive = jnp.where(t.use_state, t.primitive, primitive)
+            collision = jnp.where(t.use_state, t.collision, collision)
+        on_es = sw.embodied_state
+        prim_logits, coll_logit = jnp.where(on_es, prim_logits, 0.0), jnp.where(on_es, coll_logit, 0.0)
+        primitive, collision = jnp.where(on_es, primitive, 0), collision & on_es
 
         # the robot's completions -> memory; flow arms close their task on completion
         mem = memory_lib.write_events(ps.memory, obs.done_valid, obs.done_dest, obs.done_uid, obs.done_class,
@@ -258,8 +295,8 @@ class Policy:
                 # frame shows an object placed at tick t from t + 1 on, and its pose settles then):
                 # a decision made on the event is asked once more on the next tick
                 "echo": ps.echo & pc.echo_wake,
-                "collision": (collision != ps.collision) & ps.arm_open.any() & pc.embodied_state,
-                "stride": (ps.ticks % max(pc.backbone_stride, 1) == 0) & (pc.backbone_stride > 0)}
+                "collision": (collision != ps.collision) & ps.arm_open.any() & sw.embodied_state,
+                "stride": (ps.ticks % jnp.maximum(sw.backbone_stride, 1) == 0) & (sw.backbone_stride > 0)}
         ps = dataclasses.replace(ps, memory=mem, gate_on=on, collision=collision,
                                  echo=fire.any() | (obs.instr_new & obs.instr_spoken).any(),
                                  arm_open=ps.arm_open & ~finished, ran_out=ps.ran_out | finished,
@@ -289,7 +326,8 @@ class Policy:
                                       pc.state_sentence_len, self.frags),
                 context.memory_segment(ps.memory, p["query"], pc.memory_sentence_len, pc.memory_sentence_items,
                                        self.frags)]
-        ctx = context.build(segs, ablate=context.policy_ablation(pc.memory_mode, pc.embodied_state))
+        sw = ps.switches
+        ctx = context.build(segs, ablate=context.policy_ablation(sw.memory_mode, sw.embodied_state))
         return ctx, p["vis"].shape[0]
 
     def decide(self, params: dict, ps: PolicyState, obs: PolicyObs, p: dict) -> PolicyState:
@@ -330,13 +368,11 @@ class Policy:
         pc, mc = self.policy_cfg, self.model_cfg
         has_target = (slot >= 0) & (obs.slot_uid[jnp.maximum(slot, 0)] >= 0)
         begin = (mode == BEGIN) & ~ps.arm_open & (has_target | (pc.executor == "flow"))
-        if pc.hard_interrupt:  # serial execution: one new task at a time, and it stops the other arm
-            first = jnp.argmax(mode_logits[:, BEGIN])
-            begin = begin & ~(begin.all() & (jnp.arange(NUM_ARMS) != first))
-            stop = begin[::-1] & ps.arm_open
-            forced = ps.forced_hold | stop
-        else:
-            forced = ps.forced_hold
+        # hard interrupt: serial execution, one new task at a time, and it stops the other arm
+        hard = ps.switches.hard_interrupt
+        first = jnp.argmax(mode_logits[:, BEGIN])
+        begin = begin & ~(hard & begin.all() & (jnp.arange(NUM_ARMS) != first))
+        forced = ps.forced_hold | (hard & begin[::-1] & ps.arm_open)
         cont = (mode == CONTINUE) & ps.arm_open
         is_open = ps.arm_open | begin
         hold = jnp.where(mode == WITHHOLD, True, jnp.where(cont | begin, False, ps.arm_hold)) & is_open

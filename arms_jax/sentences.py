@@ -152,9 +152,6 @@ def memory_sentence(frags: Fragments, mem: memory_lib.Memory, q: memory_lib.Quer
     no_agent_tags) reads "the <class> was <verb>"; an unknown ordinal (mode
     no_temporal_order) is left out.
     """
-    pieces_len = 2 + items * _ITEM_PIECES
-    if mem.mode == "none":
-        return assemble(frags, jnp.zeros((pieces_len,), jnp.int32), max_len)
     slots, ok, ords = memory_lib.mentions(mem, q, items)
     arms = jnp.where(ok, mem.arm[slots], -2)
     verbs = mem.verb[slots]
@@ -180,7 +177,9 @@ def memory_sentence(frags: Fragments, mem: memory_lib.Memory, q: memory_lib.Quer
     any_ok = ok.any()
     head = jnp.stack([jnp.asarray(frags.row("<memory>")),
                       jnp.where(any_ok, frags.row("earlier"), frags.row("nothing earlier matches"))])
-    pieces = jnp.where(q.active, jnp.concatenate([head.astype(jnp.int32), body]), 0)
+    # mode none (data, not a branch): the sentence is empty, as it is with no active query
+    said = q.active & (mem.mode != memory_lib.NONE)
+    pieces = jnp.where(said, jnp.concatenate([head.astype(jnp.int32), body]), 0)
     return assemble(frags, pieces, max_len)
 
 

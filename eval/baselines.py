@@ -19,10 +19,17 @@ the Online runner: it stages the stream, tracks completions, builds the
 `PolicyObs`, runs `batch_step` (one batch-level cond skips the backbone when
 no env wakes), steps the env and records the world facts and the readouts the
 Probe protocol needs. Its memory claims (Hist) are read from the final memory.
+
+The ablation fields of a row (arms_jax.policy.SWITCHED) are data: `make_agent` builds
+the row's Policy from the canonical config (those fields at their defaults) and hands
+the row's `Switches` to the agent as part of its params, and `policy_agent` reuses
+its init/tick functions per (policy, split, instructions, controller), so rows that
+differ only in switches share one compiled rollout (eval.online caches per tick).
 """
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Callable, NamedTuple, Optional
 
 import jax
@@ -136,14 +143,29 @@ def memory_claims(mem) -> tuple[MemoryClaim, ...]:
 
 
 def policy_agent(name: str, policy, params, split: str = "heldout", instructions_path: Optional[str] = None,
-                 controller: Optional["NaiveController"] = None) -> Agent:
-    """An `Agent` running `policy` (arms_jax.policy.Policy) with `params`; the env needs camera=True."""
+                 controller: Optional["NaiveController"] = None, switches=None) -> Agent:
+    """An `Agent` running `policy` (arms_jax.policy.Policy) with `params`; the env needs camera=True.
+
+    switches: the row's arms_jax.policy.Switches (default: those of `policy.policy_cfg`). They travel
+    in the agent's params ({"policy": params, "switches": ...}), so agents of one policy share their
+    functions and compiled programs whatever their switches."""
+    from arms_jax.policy import Switches
+    init, tick, host_extra, claims = _policy_program(policy, split, instructions_path, controller)
+    sw = Switches.of(policy.policy_cfg) if switches is None else switches
+    return Agent(name, init, tick, params={"policy": params, "switches": sw}, record=POLICY_RECORD,
+                 claims=claims, host_extra=host_extra)
+
+
+@functools.lru_cache(maxsize=8)
+def _policy_program(policy, split: str, instructions_path: Optional[str], controller):
+    """(init, tick, host_extra, claims) of `policy_agent`: one set per policy and controller (cached, so
+    eval.online's compiled rollout, cached per tick function, is shared by every row that uses it)."""
     skill = policy.policy_cfg.executor == "skill"
 
     def init(env, params, key, state, extra):
         if "rgb" not in state.obs:
             raise ConfigError("sim.camera: expected True for a learned policy (it watches the head camera)")
-        return PolicyCarry(ps=policy.init_state(key, env.scene.home_qpos14),
+        return PolicyCarry(ps=policy.init_state(key, env.scene.home_qpos14, params["switches"]),
                            tracker=obs_lib.tracker_init(env.scene.num_slots),
                            pinch=jnp.asarray(UNKNOWN_PINCH),
                            controller=controller.init(env) if controller is not None else jnp.zeros(()))
@@ -159,7 +181,7 @@ def policy_agent(name: str, policy, params, split: str = "heldout", instructions
             ctrl, forced = jax.vmap(lambda c, o, p, s: controller.decide(env, c, o, p, s))(
                 ctrl, obs, programs, unstaged)
             obs = obs._replace(teacher=forced)
-        action, ps, info = policy.batch_step(params, carry.ps, obs)
+        action, ps, info = policy.batch_step(params["policy"], carry.ps, obs)
         if controller is not None:
             ctrl = jax.vmap(controller.observe)(ctrl, info)
         states = jax.vmap(env.step)(states, action)
@@ -173,7 +195,7 @@ def policy_agent(name: str, policy, params, split: str = "heldout", instructions
     def claims(carry: PolicyCarry):
         return memory_claims(carry.ps.memory)
 
-    return Agent(name, init, tick, params=params, record=POLICY_RECORD, claims=claims, host_extra=host_extra)
+    return init, tick, host_extra, claims
 
 
 # ---------------------------------------------------------------- Recognition→Controller
@@ -249,11 +271,16 @@ class OracleDecisions:
 
 def make_agent(row: str, policy_cls, base_cfg: PolicyConfig, model_cfg, params, scene, split: str = "heldout",
                instructions_path: Optional[str] = None) -> Agent:
-    """The Agent of any Table 2 row; `policy_cls` is arms_jax.policy.Policy (passed to keep imports light)."""
+    """The Agent of any Table 2 row; `policy_cls` is arms_jax.policy.Policy (passed to keep imports light).
+
+    The row's Policy has the canonical config and the row's switches are data, so consecutive rows
+    that differ only in switches run the same compiled rollout (no retrace, no recompile)."""
     if row == ORACLE:
         return dataclasses.replace(oracle_agent(), name=ORACLE)
+    from arms_jax.policy import Switches, canonical_config
     cfg = row_config(row, base_cfg)
-    policy = policy_cls(cfg, model_cfg, scene.num_slots, scene)
+    policy = policy_cls(canonical_config(cfg), model_cfg, scene.num_slots, scene)
     ctrl = (NaiveController(scene.num_slots) if row == RECOGNITION_CONTROLLER
             else OracleDecisions() if row == ORACLE_DECISIONS else None)
-    return policy_agent(row, policy, params, split, instructions_path, controller=ctrl)
+    return policy_agent(row, policy, params, split, instructions_path, controller=ctrl,
+                        switches=Switches.of(cfg))

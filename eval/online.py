@@ -74,7 +74,9 @@ def world_facts(env, state, prev_pinch: jax.Array, primitive: jax.Array) -> tupl
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Agent:
-    """A policy under evaluation (see the module docstring). Hashed by identity (jit caches per agent)."""
+    """A policy under evaluation (see the module docstring). Hashed by identity; the compiled rollout is
+    cached per (init, tick, record), so agents that share those functions (rows that differ only in
+    `params`, e.g. eval.baselines' switches) share one program."""
     name: str
     init: Callable[..., Any]
     tick: Callable[..., tuple]
@@ -131,8 +133,13 @@ def compose_episodes(comp: streams.Composer, seed: int, families: Sequence[int],
     return _composer_fn(comp)(episode_keys(seed, families, indices), jnp.asarray(families, jnp.int32))
 
 
-@functools.lru_cache(maxsize=16)
 def _runner(env, agent: Agent, chunk: int):
+    """(start, run) jitted for `agent`: cached per its functions, not the Agent, so `params` may differ."""
+    return _compiled(env, agent.init, agent.tick, agent.record, chunk)
+
+
+@functools.lru_cache(maxsize=16)
+def _compiled(env, init, tick_fn, record: tuple, chunk: int):
     # sim_mjx.expert caches per-scene constants on first use; building them inside a trace would
     # cache tracers that a later trace (another chunk length, the video run) then leaks. Build them
     # eagerly here first.
@@ -141,8 +148,8 @@ def _runner(env, agent: Agent, chunk: int):
     def run(params, states, astates, programs, extra):
         def tick(carry, _):
             s, a = carry
-            s, a, f, info = agent.tick(env, params, s, a, programs, extra)
-            rec = {k: info[k] for k in agent.record}
+            s, a, f, info = tick_fn(env, params, s, a, programs, extra)
+            rec = {k: info[k] for k in record}
             rec["nan_reset"] = s.info["nan_reset"]
             return (s, a), (f, rec)
         (s, a), out = jax.lax.scan(tick, (states, astates), None, length=chunk)
@@ -152,7 +159,7 @@ def _runner(env, agent: Agent, chunk: int):
         def one(k, x):
             k_env, k_pol = jax.random.split(k)
             s = env.reset(k_env)
-            return s, agent.init(env, params, k_pol, s, x)
+            return s, init(env, params, k_pol, s, x)
         return jax.vmap(one)(keys, extra)
     return jax.jit(start), jax.jit(run, donate_argnums=(1, 2))
 

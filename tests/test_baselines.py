@@ -160,3 +160,33 @@ def test_oracle_decisions_through_the_policy_follow_the_oracle():
     assert (want >= 0).any(axis=0).all()                        # both arms took a task within T ticks
     np.testing.assert_array_equal(got, want)
     assert int(run.records["backbone_called"][0].sum()) < T // 4   # on events, not every tick
+
+
+def test_rows_that_differ_in_switches_share_one_agent_program():
+    """make_agent builds switchable rows from the canonical config: one set of init/tick functions, so
+    eval.online's compiled rollout (cached per tick function) is shared; the switches ride in params.
+    Recognition→Controller and a MemoryVLA of another capacity keep their own."""
+    import jax
+
+    from arms_jax.config import preset
+    from arms_jax.policy import Policy, Switches
+    from eval import online
+    from sim_mjx.config import SimConfig
+    from sim_mjx.scene import build_scene
+    rc = preset("tiny")
+    scene = build_scene(SimConfig(num_slots=8))
+    params = {"w": jnp.zeros(3)}
+    rows = (B.ARMS, *B.ABLATIONS, "Fixed-rate VLA (sliding window)", "SwitchVLA")
+    agents = {r: B.make_agent(r, Policy, rc.policy, rc.model, params, scene) for r in rows}
+    first = agents[B.ARMS]
+    env = type("Env", (), {"scene": scene})()        # what the runner's cache keys on, no physics
+    for r, a in agents.items():
+        assert a.name == r and a.init is first.init and a.tick is first.tick, r
+        assert jax.tree.structure(a.params) == jax.tree.structure(first.params)
+        assert online._runner(env, a, 10) is online._runner(env, first, 10)
+        want = Switches.of(B.row_config(r, rc.policy))
+        assert jax.tree.map(lambda x, y: bool(x == y), a.params["switches"], want) == \
+            jax.tree.map(lambda _: True, want), r
+    assert rc.policy.memory_capacity != B.MEMORYVLA_CAPACITY
+    for own in (B.RECOGNITION_CONTROLLER, "MemoryVLA"):
+        assert B.make_agent(own, Policy, rc.policy, rc.model, params, scene).tick is not first.tick

@@ -16,8 +16,9 @@ import pytest
 
 from arms_jax import context as ctx_lib, memory as M, observation as O, synthetic_stream as SS
 from arms_jax.plumbing.errors import ConfigError
-from arms_jax.policy import BEGIN, CONTINUE, WITHHOLD, Policy
+from arms_jax.policy import BEGIN, CONTINUE, WITHHOLD, Policy, Switches, canonical_config
 from arms_jax.policy_config import PRESETS as POLICY_PRESETS
+from eval import baselines as B
 from models import tokenizer as tok
 from models.config import PRESETS as MODEL_PRESETS
 from sim_mjx import streams
@@ -169,9 +170,9 @@ def test_gate_rising_edge_wakes_once(policy, params):
 
 # ----------------------------------------------------------------------------- per-arm dispatch
 
-def _dispatch_run(policy, params):
+def _dispatch_run(policy, params, switches=None):
     """Left begins the foreground at tick 0; a guard fires at 3 and the decision gives it to the free right
-    arm; the right arm completes at tick 6."""
+    arm; the right arm completes at tick 6. switches: the state's (default: the policy config's)."""
     spoken, new = spoken_from({FG: 0, GUARD: 0})
     trig = np.zeros((T, N), bool)
     trig[3:, GUARD] = True
@@ -181,7 +182,7 @@ def _dispatch_run(policy, params):
     done_valid[6, 1] = True
     seq = sequence(spoken, new, trigger=trig, mode=mode, slot=slot, done_valid=done_valid,
                    done_uid=np.where(done_valid, 1, -1))
-    return scan_run(policy, params, policy.init_state(jax.random.PRNGKey(2), np.zeros(14)), seq)
+    return scan_run(policy, params, policy.init_state(jax.random.PRNGKey(2), np.zeros(14), switches), seq)
 
 
 def test_guard_goes_to_free_arm_while_foreground_continues(policy, params):
@@ -231,8 +232,8 @@ def test_collision_sentence_reaches_context_and_wakes(policy, params):
     seq = sequence(spoken, new, collision=coll, mode=per_tick({0: (BEGIN, WITHHOLD)}))
     _, (_, info) = scan_run(policy, params, policy.init_state(jax.random.PRNGKey(3), np.zeros(14)), seq)
     assert np.flatnonzero(np.asarray(info["wake_collision"])).tolist() == [4]
-    ps = policy.init_state(jax.random.PRNGKey(3), np.zeros(14))
     for off, n_state in ((policy, None), (Policy(dataclasses.replace(PC, embodied_state=False), MC, S), 0)):
+        ps = off.init_state(jax.random.PRNGKey(3), np.zeros(14))     # the switches travel in the state
         ps1, p = off.perceive(params, ps, _one_obs(seq, 4))
         ctx, _ = off.context(params, ps1, _one_obs(seq, 4), p)
         state = np.asarray(ctx.segment_ids) == ctx_lib.SEG_STATE
@@ -329,6 +330,104 @@ def test_vmap_over_8_equals_8_single_runs(policy, params):
     for a, b in zip(jax.tree.leaves(got[0]), jax.tree.leaves(ref[0])):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
     assert woke.max() > 3                                             # some tick needed more than one chunk
+
+
+# ----------------------------------------------------------------------------- switches as data
+
+# Table 2 rows that differ from ARMS only in Switches (MemoryVLA too, where the memory capacity matches).
+SWITCHABLE = (B.ARMS, *B.ABLATIONS, "Fixed-rate VLA (sliding window)", "SwitchVLA", "MemoryVLA")
+
+
+def _switches(**fields) -> Switches:
+    return Switches.of(dataclasses.replace(PC, **fields))
+
+
+def test_switchable_rows_lower_to_one_program(params):
+    """Every switchable row's batched tick, from the canonical config with the row's switches in the state,
+    lowers to the same program text: one compile serves them all."""
+    base = dataclasses.replace(PC, memory_capacity=B.MEMORYVLA_CAPACITY)
+    obs = jax.tree.map(lambda x: x[:2], sequence(*spoken_from({FG: 0})))       # ticks 0, 1 as a batch of 2
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    texts, policies = {}, set()
+    for row in SWITCHABLE:
+        cfg = B.row_config(row, base)
+        policy = Policy(canonical_config(cfg), MC, S)
+        ps = jax.vmap(lambda k: policy.init_state(k, jnp.zeros(14), Switches.of(cfg)))(keys)
+        texts[row] = jax.jit(policy.batch_step).lower(params, ps, obs).as_text()
+        policies.add(policy)
+    assert len(policies) == 1 and len(set(texts.values())) == 1
+    settings = {tuple(np.asarray(jax.tree.leaves(Switches.of(B.row_config(r, base)))).tolist()) for r in SWITCHABLE}
+    assert len(settings) == len(SWITCHABLE)                              # ... for 9 different settings
+    # the memory's mode is data too: every mode has one treedef
+    assert len({jax.tree.structure(M.init(4, 3, 5, m)) for m in M.MODES}) == 1
+
+
+def test_switches_in_the_state_drive_one_compiled_policy(policy, params):
+    """Each ablation as data through one compiled scan of the canonical policy: the hard interrupt stops the
+    other arm until the interrupting task ends; w/o embodied state the head's outputs are zero and a
+    collision never wakes the backbone; a stride wakes it every n ticks; memory modes store what they say."""
+    assert canonical_config(PC) == PC
+    n_compiled = scan_run._cache_size()
+    _, (actions, info) = _dispatch_run(policy, params, _switches(hard_interrupt=True))
+    paused, idx = np.asarray(info["paused"]), np.asarray(info["queue_idx"])
+    assert paused[3:7, 0].all() and not paused[:3].any() and not paused[7:, 0].any()
+    np.testing.assert_array_equal(idx[3:7, 0], 3)
+    assert not _dispatch_run(policy, params, _switches())[1][1]["paused"].any()
+
+    spoken, new = spoken_from({FG: 0})
+    coll = np.zeros((T,), bool)
+    coll[4:] = True
+    seq = sequence(spoken, new, collision=coll, mode=per_tick({0: (BEGIN, WITHHOLD)}))
+    for on in (True, False):
+        ps0 = policy.init_state(jax.random.PRNGKey(3), np.zeros(14), _switches(embodied_state=on))
+        _, (_, info) = scan_run(policy, params, ps0, seq)
+        assert np.flatnonzero(np.asarray(info["wake_collision"])).tolist() == ([4] if on else [])
+        assert np.asarray(info["collision"]).any() == on
+        if not on:
+            for k in ("primitive_logits", "collision_logit", "primitive"):
+                assert not np.asarray(info[k]).any(), k
+
+    for stride, woke in ((5, [0, 5, 10, 15]), (0, [])):
+        ps0 = policy.init_state(jax.random.PRNGKey(3), np.zeros(14), _switches(backbone_stride=stride))
+        _, (_, info) = scan_run(policy, params, ps0, sequence())
+        assert np.flatnonzero(np.asarray(info["wake_stride"])).tolist() == woke
+        assert np.flatnonzero(np.asarray(info["backbone_called"])).tolist() == woke
+
+    for mode, arm in (("full", 1), ("no_agent_tags", -1), ("none", None)):
+        ps, _ = _dispatch_run(policy, params, _switches(memory_mode=mode))
+        assert int(ps.memory.mode) == M.MODES.index(mode)
+        assert int(ps.memory.n_writes) == (arm is not None)
+        if arm is not None:
+            assert int(ps.memory.arm[np.argmax(np.asarray(ps.memory.valid))]) == arm
+    assert scan_run._cache_size() - n_compiled <= 1                    # at most this test's one compile
+
+
+def test_per_env_switches_in_one_batch_equal_single_runs(policy, params):
+    """A batch whose 8 envs run 8 rows' switches (batch_step, one program) equals each env run alone."""
+    rows = [r for r in SWITCHABLE if B.row_config(r, PC).memory_capacity == PC.memory_capacity]
+    assert len(rows) == 8
+    spoken, new = spoken_from({FG: 0, GUARD: 0, RECALL: 2})
+    trig = np.zeros((T, N), bool)
+    trig[3:, GUARD] = True
+    coll = np.zeros((T,), bool)
+    coll[5:9] = True
+    dv = np.zeros((T, 2), bool)
+    dv[6, 1] = dv[10, 0] = True
+    seq = sequence(spoken, new, trigger=trig, collision=coll, done_valid=dv, done_uid=np.where(dv, [[1, 0]], -1),
+                   mode=per_tick({0: (BEGIN, WITHHOLD), 3: (CONTINUE, BEGIN), 8: (BEGIN, BEGIN)}),
+                   slot=np.tile([0, 1], (T, 1)))
+    states = [policy.init_state(jax.random.PRNGKey(20 + b), np.zeros(14), Switches.of(B.row_config(r, PC)))
+              for b, r in enumerate(rows)]
+    singles = [scan_run(policy, params, s, seq) for s in states]
+    stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
+    seq_b = jax.tree.map(lambda x: jnp.broadcast_to(x[:, None], (T, 8) + x.shape[1:]), seq)
+    ps_b, (a_b, info_b) = scan_batch(policy, params, stack(states), seq_b)
+    for b, (ps, (a, info)) in enumerate(singles):
+        np.testing.assert_allclose(np.asarray(a_b[:, b]), np.asarray(a), rtol=1e-5, atol=1e-5)
+        for k in ("backbone_called", "paused", "arm_open", "wake_collision", "wake_stride", "memory_writes"):
+            np.testing.assert_array_equal(np.asarray(info_b[k][:, b]), np.asarray(info[k]), err_msg=rows[b] + k)
+    calls = np.asarray(ps_b.backbone_calls)
+    assert len(set(calls.tolist())) > 1                               # the rows do behave differently
 
 
 # ----------------------------------------------------------------------------- observation, config
