@@ -151,9 +151,9 @@ def build(segments: Sequence[Segment], ablate: Any = (), width: Optional[int] = 
 
 def policy_ablation(memory_mode: Any, embodied_state: Any) -> Any:
     """Segment kinds a policy removes: the memory sentence in mode `none`, the state sentence when the
-    embodied-state head is off. A mode name and a Python bool give a static tuple of kinds; a mode code
-    (memory.MODES index) or a bool array, possibly traced, give the `build` drop mask bool[NUM_SEG]."""
-    if isinstance(memory_mode, str) and isinstance(embodied_state, bool):
+    embodied-state head is off. A mode name and a host bool give a static tuple of kinds; a mode code
+    (memory.MODES index) or a jax bool array, possibly traced, give the `build` drop mask bool[NUM_SEG]."""
+    if isinstance(memory_mode, str) and not isinstance(embodied_state, jax.Array):
         memory_lib.check_mode(memory_mode)
         return tuple(k for k, off in ((SEG_MEMORY, memory_mode == "none"), (SEG_STATE, not embodied_state))
                      if off)
