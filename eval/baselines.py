@@ -25,6 +25,8 @@ the row's Policy from the canonical config (those fields at their defaults) and 
 the row's `Switches` to the agent as part of its params, and `policy_agent` reuses
 its init/tick functions per (policy, split, instructions, controller), so rows that
 differ only in switches share one compiled rollout (eval.online caches per tick).
+The switches are the agent's per-env params (`Agent.per_env`), so such rows also
+run together in one batch, each env with its row's switches (`online.evaluate_rows`).
 """
 from __future__ import annotations
 
@@ -148,12 +150,13 @@ def policy_agent(name: str, policy, params, split: str = "heldout", instructions
 
     switches: the row's arms_jax.policy.Switches (default: those of `policy.policy_cfg`). They travel
     in the agent's params ({"policy": params, "switches": ...}), so agents of one policy share their
-    functions and compiled programs whatever their switches."""
+    functions and compiled programs whatever their switches; "switches" is per-env (`Agent.per_env`), so
+    agents of one policy also run in one batch (eval.online.evaluate_rows), env b with its row's."""
     from arms_jax.policy import Switches
     init, tick, host_extra, claims = _policy_program(policy, split, instructions_path, controller)
     sw = Switches.of(policy.policy_cfg) if switches is None else switches
     return Agent(name, init, tick, params={"policy": params, "switches": sw}, record=POLICY_RECORD,
-                 claims=claims, host_extra=host_extra)
+                 claims=claims, host_extra=host_extra, per_env=("switches",))
 
 
 @functools.lru_cache(maxsize=8)
@@ -274,7 +277,8 @@ def make_agent(row: str, policy_cls, base_cfg: PolicyConfig, model_cfg, params, 
     """The Agent of any Table 2 row; `policy_cls` is arms_jax.policy.Policy (passed to keep imports light).
 
     The row's Policy has the canonical config and the row's switches are data, so consecutive rows
-    that differ only in switches run the same compiled rollout (no retrace, no recompile)."""
+    that differ only in switches run the same compiled rollout (no retrace, no recompile), or one
+    rollout together (eval.online.evaluate_rows)."""
     if row == ORACLE:
         return dataclasses.replace(oracle_agent(), name=ORACLE)
     from arms_jax.policy import Switches, canonical_config

@@ -8,7 +8,9 @@ runner vmaps over envs and scans over ticks,
 
 `tick` is batch-level (leading axis B on everything but `params`), so a policy
 can skip work for the whole batch with one `lax.cond` (arms_jax.policy's
-`batch_step`); `params` is a jit argument shared by all envs. `tick` stages the person's appearances, decides, steps the env and returns
+`batch_step`); `params` is a jit argument shared by all envs, except the keys
+of a dict `params` that `Agent.per_env` names (eval.baselines' "switches"):
+`init` sees one env's value of those, `tick` the batch's [B, ...]. `tick` stages the person's appearances, decides, steps the env and returns
 this tick's world `Facts` (read off the physics after the step, never the
 policy's claims) plus an `info` dict of readouts (`Agent.record` names which
 are kept per tick). `extra` is a per-episode pytree made on the host once
@@ -20,6 +22,12 @@ policy sees the same streams whatever the batch size, and a run is
 deterministic on CPU. `evaluate` runs `EvalConfig.episodes_per_family`
 episodes of each family and returns their `RolloutLog`s; the logs' specs come
 from `eval.episode_spec` (the stream program and the run's own history).
+`evaluate_rows` runs several agents that share one program (`same_program`:
+the same functions and shared params, differing only in their per-env
+params, e.g. Table 2's switchable rows) as ONE rollout over (row, family,
+episode) triples, each env with its row's per-env params; an episode's seed
+depends only on (family, index), so each row's logs equal its own `evaluate`
+at the same batch size.
 """
 from __future__ import annotations
 
@@ -75,8 +83,11 @@ def world_facts(env, state, prev_pinch: jax.Array, primitive: jax.Array) -> tupl
 @dataclasses.dataclass(frozen=True, eq=False)
 class Agent:
     """A policy under evaluation (see the module docstring). Hashed by identity; the compiled rollout is
-    cached per (init, tick, record), so agents that share those functions (rows that differ only in
-    `params`, e.g. eval.baselines' switches) share one program."""
+    cached per (init, tick, record, per_env), so agents that share those functions (rows that differ only
+    in `params`, e.g. eval.baselines' switches) share one program.
+
+    per_env: keys of `params` (a dict) that are per-env settings: `init` gets one env's value, `tick`
+    the batch's (leading axis B); agents that differ only there run in one batch (`evaluate_rows`)."""
     name: str
     init: Callable[..., Any]
     tick: Callable[..., tuple]
@@ -84,6 +95,7 @@ class Agent:
     record: tuple[str, ...] = ()
     claims: Optional[Callable[[Any], tuple[MemoryClaim, ...]]] = None
     host_extra: Optional[Callable[[Any, str], Any]] = None    # (programs [B] host, split) -> extra [B, ...]
+    per_env: tuple[str, ...] = ()
 
 
 # ---------------------------------------------------------------- the oracle as an Agent
@@ -135,11 +147,61 @@ def compose_episodes(comp: streams.Composer, seed: int, families: Sequence[int],
 
 def _runner(env, agent: Agent, chunk: int):
     """(start, run) jitted for `agent`: cached per its functions, not the Agent, so `params` may differ."""
-    return _compiled(env, agent.init, agent.tick, agent.record, chunk)
+    return _compiled(env, agent.init, agent.tick, agent.record, tuple(agent.per_env), chunk)
+
+
+def _shared_params(agent: Agent):
+    if not agent.per_env:
+        return agent.params
+    return {k: v for k, v in agent.params.items() if k not in agent.per_env}
+
+
+def same_program(a: Agent, b: Agent) -> bool:
+    """Whether `a` and `b` can run in one batch: the same functions (init, tick, record, claims,
+    host_extra, per_env) and the same shared params (the very same arrays), per-env params of one
+    structure."""
+    if not all(getattr(a, k) is getattr(b, k) for k in ("init", "tick", "claims", "host_extra")):
+        return False
+    if a.record != b.record or tuple(a.per_env) != tuple(b.per_env):
+        return False
+    la, ta = jax.tree.flatten(_shared_params(a))
+    lb, tb = jax.tree.flatten(_shared_params(b))
+    if ta != tb or len(la) != len(lb) or not all(x is y for x, y in zip(la, lb)):
+        return False
+    return all(jax.tree.structure(a.params[k]) == jax.tree.structure(b.params[k]) for k in a.per_env)
+
+
+def group_agents(agents: Sequence[Agent]) -> list[list[int]]:
+    """Indices of `agents` grouped by `same_program` (first-seen order): each group can be one rollout."""
+    groups: list[list[int]] = []
+    for i, a in enumerate(agents):
+        for g in groups:
+            if same_program(agents[g[0]], a):
+                g.append(i)
+                break
+        else:
+            groups.append([i])
+    return groups
+
+
+def batch_params(agents: Sequence[Agent], rows: Sequence[int]):
+    """The params of a batch whose env b runs agents[rows[b]] (agents of one program): the shared ones
+    of agents[0], each per-env key stacked to [B, ...] (B = len(rows))."""
+    a0 = agents[0]
+    if not a0.per_env:
+        return a0.params
+    require(isinstance(a0.params, dict), f"{a0.name} params", "a dict when Agent.per_env is set",
+            type(a0.params).__name__, ConfigError)
+    out = dict(a0.params)
+    rows = [int(r) for r in rows]
+    for k in a0.per_env:
+        out[k] = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(xs[r]) for r in rows]),
+                              *[a.params[k] for a in agents])
+    return out
 
 
 @functools.lru_cache(maxsize=16)
-def _compiled(env, init, tick_fn, record: tuple, chunk: int):
+def _compiled(env, init, tick_fn, record: tuple, per_env: tuple, chunk: int):
     # sim_mjx.expert caches per-scene constants on first use; building them inside a trace would
     # cache tracers that a later trace (another chunk length, the video run) then leaks. Build them
     # eagerly here first.
@@ -156,11 +218,12 @@ def _compiled(env, init, tick_fn, record: tuple, chunk: int):
         return s, a, out
 
     def start(params, keys, extra):
-        def one(k, x):
+        def one(p, k, x):
             k_env, k_pol = jax.random.split(k)
             s = env.reset(k_env)
-            return s, init(env, params, k_pol, s, x)
-        return jax.vmap(one)(keys, extra)
+            return s, init(env, p, k_pol, s, x)
+        axes = {k: (0 if k in per_env else None) for k in params} if per_env else None
+        return jax.vmap(one, in_axes=(axes, 0, 0))(params, keys, extra)
     return jax.jit(start), jax.jit(run, donate_argnums=(1, 2))
 
 
@@ -182,16 +245,20 @@ class Run(NamedTuple):
 
 
 def rollout(env, agent: Agent, programs, keys: jax.Array, ticks: int, chunk: int = 50, split: str = "heldout",
-            desc: str = "") -> Run:
-    """Run `agent` on a batch of programs for `ticks` ticks from reset (chunks of `chunk` ticks)."""
+            desc: str = "", params=None) -> Run:
+    """Run `agent` on a batch of B programs (keys [B, 2]) for `ticks` ticks from reset (chunks of
+    `chunk` ticks). params: the batch's params (`batch_params`: per-env keys [B, ...]); default
+    `agent.params` with its per-env keys broadcast to every env."""
     require(ticks >= 1, "stream.ticks", "an int >= 1", ticks, ConfigError)
     chunk = _chunk_length(ticks, chunk)
     host_programs = jax.tree.map(np.asarray, programs)
     B = int(host_programs.family.shape[0])
+    if params is None:
+        params = batch_params([agent], [0] * B)
     extra = agent.host_extra(host_programs, split) if agent.host_extra is not None else jnp.zeros((B,))
     start, run = _runner(env, agent, chunk)
     t0 = time.perf_counter()
-    states, astates = start(agent.params, keys, extra)
+    states, astates = start(params, keys, extra)
     outs = []
     done = 0
     with bar(total=ticks, desc=desc or agent.name, unit="tick") as pb:
@@ -199,9 +266,9 @@ def rollout(env, agent: Agent, programs, keys: jax.Array, ticks: int, chunk: int
             n = min(chunk, ticks - done)
             if n != chunk:   # the tail: a second compiled length (only when ticks % chunk != 0)
                 _, run_tail = _runner(env, agent, n)
-                states, astates, out = run_tail(agent.params, states, astates, programs, extra)
+                states, astates, out = run_tail(params, states, astates, programs, extra)
             else:
-                states, astates, out = run(agent.params, states, astates, programs, extra)
+                states, astates, out = run(params, states, astates, programs, extra)
             outs.append(jax.tree.map(np.asarray, out))
             done += n
             pb.update(n)
@@ -248,37 +315,71 @@ def episode_plan(cfg: EvalConfig, families: Sequence[str] = streams.FAMILIES,
 def evaluate(env, agent: Agent, comp: streams.Composer, cfg: EvalConfig, *, ticks: int, batch: int,
              families: Sequence[str] = streams.FAMILIES, episodes: Optional[int] = None, chunk: int = 50,
              keep_runs: bool = False, first: int = 0) -> tuple[list[RolloutLog], dict]:
-    """Every episode of the plan in batches of `batch` envs. Returns (logs, stats).
+    """Every episode of the plan in batches of `batch` envs. Returns (logs [E], stats).
 
-    stats: {"episodes", "ticks", "seconds", "episodes_per_s", "nan_resets", "records" (per-tick
-    readouts [E, T, ...] when keep_runs), "programs" (host programs [E] when keep_runs)}.
+    stats: {"episodes", "ticks", "seconds", "episodes_per_s", "nan_resets", "rollout_rows" (1),
+    "records" (per-tick readouts [E, T, ...] when keep_runs), "programs" (host programs [E] when
+    keep_runs)}. The one-row case of `evaluate_rows` (same batches, same program).
+    """
+    logs, stats = evaluate_rows(env, [agent], comp, cfg, ticks=ticks, batch=batch, families=families,
+                                episodes=episodes, chunk=chunk, keep_runs=keep_runs, first=first)
+    return logs[0], stats[0]
+
+
+def evaluate_rows(env, agents: Sequence[Agent], comp: streams.Composer, cfg: EvalConfig, *, ticks: int,
+                  batch: int, families: Sequence[str] = streams.FAMILIES, episodes: Optional[int] = None,
+                  chunk: int = 50, keep_runs: bool = False, first: int = 0) -> tuple[list[list[RolloutLog]],
+                                                                                    list[dict]]:
+    """The plan's episodes of every agent (R agents of one program, `same_program`) as ONE rollout:
+    the R x E (row, family, episode) triples, episode-major with the rows interleaved, in batches
+    of `batch` envs, env b running its row's per-env params (`batch_params`). Episodes are seeded
+    by (family, index) alone, so row r's logs equal `evaluate(env, agents[r], ...)` at this batch.
+
+    Returns (logs [R][E], stats [R]): per row {"episodes" (its E), "ticks", "seconds" and
+    "episodes_per_s" (of the whole shared rollout: R x E episodes), "nan_resets" (its own),
+    "rollout_rows" (R), "records" [E, T, ...] and "programs" [E] (its own, when keep_runs)}.
     """
     comp.check()
-    plan = episode_plan(cfg, families, episodes, first)
+    require(len(agents) >= 1, "evaluate_rows agents", "at least one Agent", len(agents), ConfigError)
+    a0 = agents[0]
+    odd = [a.name for a in agents[1:] if not same_program(a0, a)]
+    require(not odd, "evaluate_rows agents", f"agents sharing {a0.name}'s program (same_program)", odd,
+            ConfigError)
+    R = len(agents)
+    plan = [(r, f, i) for f, i in episode_plan(cfg, families, episodes, first) for r in range(R)]
     rxy = spec_lib.receptacle_xy(env.scene)
-    logs: list[RolloutLog] = []
-    seconds, nan_resets, kept = 0.0, 0, []
+    logs: list[list[RolloutLog]] = [[] for _ in range(R)]
+    seconds, nan_resets, kept, kept_rows = 0.0, [0] * R, [], []
+    name = a0.name if R == 1 else f"{a0.name} +{R - 1} rows"
     for b0 in range(0, len(plan), batch):
         part = plan[b0:b0 + batch]
-        fams, idx = [p[0] for p in part], [p[1] for p in part]
+        rows, fams, idx = [p[0] for p in part], [p[1] for p in part], [p[2] for p in part]
         pad = batch - len(part)               # keep one compiled batch size
-        fams_p, idx_p = fams + fams[:1] * pad, idx + idx[:1] * pad
+        rows_p, fams_p, idx_p = rows + rows[:1] * pad, fams + fams[:1] * pad, idx + idx[:1] * pad
         programs, keys = compose_episodes(comp, cfg.seed, fams_p, idx_p)
-        run = rollout(env, agent, programs, keys, ticks, chunk=chunk, split=cfg.split,
-                      desc=f"{agent.name} {b0 + len(part)}/{len(plan)}")
+        run = rollout(env, a0, programs, keys, ticks, chunk=chunk, split=cfg.split,
+                      desc=f"{name} {b0 + len(part)}/{len(plan)}", params=batch_params(agents, rows_p))
         if pad:
             run = Run(*(jax.tree.map(lambda x: x[:len(part)], v) if k != "seconds" else v
                         for k, v in run._asdict().items()))
         seconds += run.seconds
-        nan_resets += int(run.records["nan_reset"].sum())
-        logs += logs_from_run(run, agent, cfg, env.cfg.ctrl_dt, idx, rxy)
+        nan = run.records["nan_reset"].reshape(len(part), -1).sum(1)
+        for r, lg, n in zip(rows, logs_from_run(run, a0, cfg, env.cfg.ctrl_dt, idx, rxy), nan):
+            logs[r].append(lg)
+            nan_resets[r] += int(n)
         if keep_runs:
             kept.append(run)
-    stats = {"episodes": len(logs), "ticks": ticks, "seconds": seconds,
-             "episodes_per_s": len(logs) / seconds if seconds > 0 else None, "nan_resets": nan_resets}
-    if keep_runs:
-        stats["records"] = {k: np.concatenate([r.records[k] for r in kept]) for k in kept[0].records}
-        stats["programs"] = jax.tree.map(lambda *xs: np.concatenate(xs), *[r.programs for r in kept])
+            kept_rows += rows
+    stats = []
+    for r in range(R):
+        st = {"episodes": len(logs[r]), "ticks": ticks, "seconds": seconds,
+              "episodes_per_s": len(plan) / seconds if seconds > 0 else None, "nan_resets": nan_resets[r],
+              "rollout_rows": R}
+        if keep_runs:
+            sel = np.asarray(kept_rows) == r
+            st["records"] = {k: np.concatenate([k_.records[k] for k_ in kept])[sel] for k in kept[0].records}
+            st["programs"] = jax.tree.map(lambda *xs: np.concatenate(xs)[sel], *[k_.programs for k_ in kept])
+        stats.append(st)
     return logs, stats
 
 

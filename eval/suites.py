@@ -7,8 +7,10 @@ and `long` (the same rows on >= 10-minute never-reset streams: retention and mem
 Per row: Online rollouts of `episodes` per family (held-out paraphrases
 unless `eval.split` says otherwise; a user template file with
 `instructions`), the logs (`logs/<row>.jsonl`), the metrics, then
-report.md / metrics.jsonl / plots (eval.report). Without a checkpoint only the
-Oracle row can run (it needs no trained model).
+report.md / metrics.jsonl / plots (eval.report). Rows that differ only in
+their switches (eval.baselines) run as one batched rollout over (row, family,
+episode); their logs are what each row alone would give. Without a checkpoint
+only the Oracle row can run (it needs no trained model).
 """
 from __future__ import annotations
 
@@ -170,37 +172,58 @@ def _evaluate_rows(st: _Setup, out: Path, families: Sequence[str], instructions:
                    keep_records: Sequence[str] = (), resume: bool = False) -> tuple[dict, dict, dict, dict]:
     """Every row of `st`: Online rollouts -> logs/<row>.jsonl (+ .stats.json), metrics, failure table.
 
-    resume: a row whose logs already hold exactly the planned episodes is read back, not rerun
-    (`reusable_logs`), so an interrupted suite continues where it stopped. Returns (results, extra
-    run statistics, failures, {row: {record: [E, T] array}} for the per-tick readouts named in
-    `keep_records` that the row's agent records; rows read back keep none).
+    Rows that share one program (`online.same_program`: Table 2's switchable rows, built from one
+    canonical config with their switches as per-env data) run as ONE rollout (`online.evaluate_rows`,
+    batch `st.batch` over their (row, family, episode) triples); the Oracle, Recognition→Controller,
+    the oracle-decisions row and a row of another memory capacity run apart. Each row's logs equal
+    its own run's; its stats' episodes_per_s and wall_s are the shared rollout's (rollout_rows > 1,
+    rollout_group names the rows). resume: a row whose logs already hold exactly the planned
+    episodes is read back, not rerun (`reusable_logs`), so an interrupted suite continues where it
+    stopped. Returns (results, extra run statistics, failures, {row: {record: [E, T] array}} for the
+    per-tick readouts named in `keep_records` that the row's agent records; rows read back keep none).
     """
     import jax
 
     from arms_jax.plumbing.rundir import atomic_write_json
     (out / "logs").mkdir(parents=True, exist_ok=True)
-    results, extra, failures, kept = {}, {}, {}, {}
+    extra, kept, row_logs = {}, {}, {}
+    todo = []
     for r in st.rows:
         old = reusable_logs(out, r, families, st.ecfg.episodes_per_family, st.ticks) if resume else None
         if old is not None:
-            logs, extra[r] = old
-            extra[r] = {**extra[r], "read_back": True}
+            row_logs[r], stats = old
+            extra[r] = {**stats, "read_back": True}
         else:
-            agent = _agent(st, r, instructions)
-            t0 = time.perf_counter()
-            row_env = st.oracle_env if r == baselines.ORACLE else st.env
-            want = [k for k in keep_records if k in agent.record]
-            logs, stats = online.evaluate(row_env, agent, st.comp, st.ecfg, ticks=st.ticks, batch=st.batch,
-                                          families=families, keep_runs=bool(want))
+            todo.append(r)
+    agents = [_agent(st, r, instructions) for r in todo]
+    # the Oracle row runs on its own env (no camera): never in a learned row's group
+    envs = [st.oracle_env if r == baselines.ORACLE else st.env for r in todo]
+    groups = [[todo[i] for i in g] for g in online.group_agents(agents)]
+    by_row = dict(zip(todo, zip(agents, envs)))
+    for group in groups:
+        group_agents = [by_row[r][0] for r in group]
+        row_env = by_row[group[0]][1]
+        assert all(by_row[r][1] is row_env for r in group)
+        want = [k for k in keep_records if k in group_agents[0].record]
+        t0 = time.perf_counter()
+        logs_r, stats_r = online.evaluate_rows(row_env, group_agents, st.comp, st.ecfg, ticks=st.ticks,
+                                               batch=st.batch, families=families, keep_runs=bool(want))
+        wall = time.perf_counter() - t0
+        for r, logs, stats in zip(group, logs_r, stats_r):
             write_jsonl(out / "logs" / f"{slug(r)}.jsonl", logs)
             extra[r] = {"episodes": stats["episodes"], "episodes_per_s": stats["episodes_per_s"],
-                        "wall_s": time.perf_counter() - t0, "nan_resets": stats["nan_resets"],
-                        "device": str(jax.devices()[0])}
+                        "wall_s": wall, "nan_resets": stats["nan_resets"], "device": str(jax.devices()[0]),
+                        "rollout_rows": len(group),
+                        **({"rollout_group": " + ".join(group)} if len(group) > 1 else {})}
             atomic_write_json(out / "logs" / f"{slug(r)}.stats.json", extra[r])
             if want:
                 kept[r] = {k: stats["records"][k] for k in want}
-        results[r] = summarize(logs, st.ecfg)
-        failures[r] = failure_table(logs, st.ecfg)
+            row_logs[r] = logs
+    results, failures = {}, {}
+    for r in st.rows:
+        results[r] = summarize(row_logs[r], st.ecfg)
+        failures[r] = failure_table(row_logs[r], st.ecfg)
+    extra = {r: extra[r] for r in st.rows}
     return results, extra, failures, kept
 
 

@@ -54,3 +54,37 @@ def test_table2_resume_reads_complete_rows_back_instead_of_running_them(tmp_path
     with pytest.warns(RuntimeWarning, match="holds other episodes"):
         assert suites.reusable_logs(tmp_path, suites.baselines.ORACLE, ("A",), 2, 1300) is None
     assert suites.reusable_logs(tmp_path, "ARMS", ("A",), 2, 1000) is None          # no file: the row runs
+
+
+def test_switchable_rows_as_one_rollout_equal_the_rows_run_alone(tmp_path):
+    """Two switchable rows (ARMS, Fixed-rate: memory, embodied state and backbone stride differ) run as
+    ONE rollout (batch 2 over (row, family B, episode): each batch mixes the rows) write exactly the
+    logs, kept readouts and episode counts each row gives alone at the same batch; resume reads the
+    complete rows back and reruns only a missing one. Fresh tiny weights (no checkpoint), 30 ticks."""
+    import numpy as np
+
+    from eval import baselines as B
+
+    fixed = "Fixed-rate VLA (sliding window)"
+    cfg = config_lib.override(config_lib.preset("tiny"), {"stream.skill_ticks": "6"})
+    st = suites._setup(cfg, None, 2, (B.ORACLE_DECISIONS,), None, 2, 30, ("B",))
+    group = st._replace(rows=(B.ARMS, fixed))
+    keep = ("backbone_called",)
+    _, extra, _, kept = suites._evaluate_rows(group, tmp_path / "group", ("B",), None, keep_records=keep)
+    assert [extra[r]["rollout_rows"] for r in group.rows] == [2, 2]
+    assert extra[B.ARMS]["rollout_group"] == f"{B.ARMS} + {fixed}" and extra[B.ARMS]["episodes"] == 2
+    for r in group.rows:
+        _, ex1, _, kept1 = suites._evaluate_rows(st._replace(rows=(r,)), tmp_path / "seq", ("B",), None,
+                                                 keep_records=keep)
+        assert ex1[r]["rollout_rows"] == 1 and ex1[r]["episodes"] == 2
+        name = f"{suites.slug(r)}.jsonl"
+        assert (tmp_path / "group" / "logs" / name).read_text() == (tmp_path / "seq" / "logs" / name).read_text(), r
+        np.testing.assert_array_equal(kept[r]["backbone_called"], kept1[r]["backbone_called"])
+    assert kept[B.ARMS]["backbone_called"].shape == (2, 30)
+    assert not np.array_equal(kept[B.ARMS]["backbone_called"], kept[fixed]["backbone_called"])  # rows differ
+    # resume: both rows complete -> read back; one removed -> only that row runs (alone), same logs
+    (tmp_path / "group" / "logs" / f"{suites.slug(fixed)}.jsonl").unlink()
+    _, ex2, _, _ = suites._evaluate_rows(group, tmp_path / "group", ("B",), None, resume=True)
+    assert ex2[B.ARMS].get("read_back") and not ex2[fixed].get("read_back") and ex2[fixed]["rollout_rows"] == 1
+    name = f"{suites.slug(fixed)}.jsonl"
+    assert (tmp_path / "group" / "logs" / name).read_text() == (tmp_path / "seq" / "logs" / name).read_text()
