@@ -12,7 +12,7 @@ from arms_jax.plumbing.errors import DataError
 from train import dataset as ds
 from train import mcap_io
 from train.config import DataConfig
-from train.data import KIND_IDS, Loader, Visit, plan_visits
+from train.data import KIND_IDS, Loader, StreamCache, Visit, plan_visits
 from train.synthetic import synthetic_record
 
 N, T = 6, 40
@@ -145,6 +145,31 @@ def test_visits_read_exactly_their_slices(dset):
     for bad in ([], [Visit(len(train), 0, (0,), 1)], [Visit(0, 0, (2,), 2)]):
         with pytest.raises(DataError, match="visits"):
             Loader(dset, CFG, batch_size=4, visits=bad)
+
+
+def test_stream_cache_serves_later_visits_and_stays_bounded(dset, monkeypatch):
+    from train import data as data_lib
+    parts = [Visit(1, 99, (0,), 2), Visit(3, 7, (1,), 2)]
+
+    def batches(cache):
+        with Loader(dset, CFG, batch_size=8, epochs=1, visits=parts, cache=cache) as L:
+            return [(b["stream"].copy(), b["tick"].copy(), b["rgb"].copy()) for b in L]
+
+    calls = []
+    real = data_lib._prepare
+    monkeypatch.setattr(data_lib, "_prepare", lambda *a, **k: calls.append(a[2]) or real(*a, **k))
+    cache = StreamCache(1 << 30)
+    first, again = batches(cache), batches(cache)
+    assert sorted(calls) == [1, 3]                       # the second loader read no shard
+    for (s0, t0, r0), (s1, t1, r1) in zip(first, again):
+        np.testing.assert_array_equal(s0, s1)
+        np.testing.assert_array_equal(t0, t1)
+        np.testing.assert_array_equal(r0, r1)
+    one = data_lib._nbytes(cache.get(1))
+    small = StreamCache(int(one * 1.5))                  # room for one stream: the older one leaves
+    for i in (1, 3):
+        small.put(cache.get(i))
+    assert small.get(1) is None and small.get(3) is not None and small.bytes <= small.max_bytes
 
 
 def _order(dset, cfg, seed, n=6):

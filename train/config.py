@@ -27,6 +27,7 @@ class DataConfig:
     shuffle_buffer: int = ranged(4096, lo=1)             # samples held for shuffling
     resident_streams: int = ranged(8, lo=1)              # streams interleaved at once
     visit_ticks: int = ranged(128, lo=1)                 # a training run reads streams this many samples at a time
+    stream_cache_mb: int = ranged(2048, lo=0)            # prepared streams a run keeps between visits (MiB)
     workers: int = ranged(2, lo=0)                       # JPEG-decode workers (0: in the caller)
     worker_kind: str = one_of("thread", ("thread", "process"))
     prefetch: int = ranged(4, lo=1)                      # batches decoded ahead

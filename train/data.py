@@ -24,6 +24,7 @@ import collections
 import concurrent.futures as cf
 import dataclasses
 import multiprocessing
+import threading
 import warnings
 from pathlib import Path
 from typing import Any, Callable, Iterator, Optional, Sequence
@@ -196,6 +197,44 @@ def _prepare(path: Path, entry: dict, index: int, cfg: DataConfig, vocab: dict[s
         query=_queries(sh.meta, instr))
 
 
+def _nbytes(s: _Stream) -> int:
+    arrays = [s.proprio, s.action, *s.labels.values(), s.instr_ids, s.instr_mask, s.ev]
+    return sum(len(b) for b in s.jpeg) + sum(a.nbytes for a in arrays) + (0 if s.seg is None else s.seg.nbytes)
+
+
+class StreamCache:
+    """Prepared streams kept between loaders (least recently used first out), at most `max_bytes`.
+
+    A training run opens one loader per checkpoint segment and visits each stream in slices
+    (`plan_visits`), so without it a stream's shard would be read, checked and parsed again at
+    every visit. Keyed by the stream's index in the split: share one cache only between loaders
+    of the same dataset, split and data config.
+    """
+
+    def __init__(self, max_bytes: int):
+        self.max_bytes, self.bytes = int(max_bytes), 0
+        self._items: collections.OrderedDict[int, _Stream] = collections.OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, index: int) -> Optional[_Stream]:
+        with self._lock:
+            s = self._items.get(index)
+            if s is not None:
+                self._items.move_to_end(index)
+            return s
+
+    def put(self, s: _Stream) -> None:
+        n = _nbytes(s)
+        with self._lock:
+            if n > self.max_bytes or s.index in self._items:
+                return
+            self._items[s.index] = s
+            self.bytes += n
+            while self.bytes > self.max_bytes:
+                _, old = self._items.popitem(last=False)
+                self.bytes -= _nbytes(old)
+
+
 def decode_frames(jpegs: list[bytes]) -> np.ndarray:
     """u8[N, H, W, 3] from N JPEG frames (the work the background workers do)."""
     return np.stack([mcap_io.decode_jpeg(b) for b in jpegs])
@@ -229,12 +268,14 @@ class Loader:
     slots 1.. the newest guard / recall instructions in issue order.
 
     visits: read these parts of streams (`plan_visits`), in this order, instead of every tick of
-    every stream in a seeded order (each further epoch reads them again).
+    every stream in a seeded order (each further epoch reads them again). cache: a StreamCache
+    to take prepared streams from and put them in (shared by a run's segment loaders).
     """
 
     def __init__(self, dataset_dir: str | Path, cfg: DataConfig, *, batch_size: int, split: Optional[str] = "train",
                  seed: int = 0, epochs: Optional[int] = None, shuffle: bool = True,
-                 strict: Optional[bool] = None, visits: Optional[Sequence[Visit]] = None):
+                 strict: Optional[bool] = None, visits: Optional[Sequence[Visit]] = None,
+                 cache: Optional[StreamCache] = None):
         self.dir = Path(dataset_dir)
         self.cfg, self.batch_size, self.seed = cfg, int(batch_size), int(seed)
         self.epochs, self.shuffle = epochs, shuffle
@@ -247,6 +288,7 @@ class Loader:
             raise DataError(f"{self.dir / ds.INDEX_NAME}: no streams in split {split!r}")
         self.stream_ids = [e["id"] for e in self.entries]
         self.visits = None if visits is None else list(visits)
+        self.cache = cache
         if self.visits is not None:
             bad = [v for v in self.visits if not 0 <= v.stream < len(self.entries) or v.of < 1
                    or not v.chunks or not all(0 <= c < v.of for c in v.chunks)]
@@ -330,6 +372,8 @@ class Loader:
     def _load(self, i: int) -> tuple[int, "_Stream | DataError"]:
         e = self.entries[i]
         path = self.dir / e["file"]
+        if self.cache is not None and (s := self.cache.get(i)) is not None:
+            return i, s
         try:
             s = _prepare(path, e, i, self.cfg, self.vocab, self.encode)
             if s.jpeg and mcap_io.decode_jpeg(s.jpeg[0]).shape != self.image_shape:
@@ -338,6 +382,8 @@ class Loader:
                 got = s.labels.get(n)
                 if got is None or got.shape[1:] != shape or got.dtype.name != dt:
                     raise DataError(f"{path}: label {n!r} is not {dt}{list(shape)} like the rest of the split")
+            if self.cache is not None:
+                self.cache.put(s)
             return i, s
         except DataError as err:
             return i, err  # reported by the sampler, in order

@@ -65,7 +65,7 @@ from train import dataset as ds
 from train import loss as loss_lib
 from train import mcap_io, normalize, optim
 from train import step as step_lib
-from train.data import Loader, plan_visits
+from train.data import Loader, StreamCache, plan_visits
 
 CKPT_DIR = "checkpoints"
 METRICS = "metrics.jsonl"
@@ -111,13 +111,14 @@ def segment_seed(seed: int, segment: int) -> int:
 
 
 def segment_loader(data_dir: str | Path, cfg: config_lib.RunConfig, micro_batch: int, segment_len: int,
-                   segment: int) -> Loader:
+                   segment: int, cache: Optional[StreamCache] = None) -> Loader:
     """The loader of training segment `segment` (segment_len micro-batches of micro_batch samples):
-    its share of the training streams (train.data.plan_visits), in a loader seeded for the segment."""
+    its share of the training streams (train.data.plan_visits), in a loader seeded for the segment,
+    taking prepared streams from `cache` (one per run) where it has them."""
     ticks = [e["ticks"] for e in ds.select(ds.load_index(data_dir), "train")]
     visits = plan_visits(ticks, segment_len * micro_batch, cfg.data, cfg.train.seed, segment)
     return Loader(data_dir, cfg.data, batch_size=micro_batch, split="train",
-                  seed=segment_seed(cfg.train.seed, segment), visits=visits)
+                  seed=segment_seed(cfg.train.seed, segment), visits=visits, cache=cache)
 
 
 def _config_changes(old: config_lib.RunConfig, new: config_lib.RunConfig) -> list[str]:
@@ -138,11 +139,12 @@ class _TrainBatches:
     def __init__(self, data_dir: Path, cfg: config_lib.RunConfig, micro_batch: int, segment_len: int, start: int):
         self.data_dir, self.cfg, self.mb, self.seg_len = data_dir, cfg, micro_batch, segment_len
         self.k, self.loader = start, None
+        self.cache = StreamCache(cfg.data.stream_cache_mb << 20)
 
     def _open(self, segment: int) -> Loader:
         if self.loader is not None:
             self.loader.close()
-        return segment_loader(self.data_dir, self.cfg, self.mb, self.seg_len, segment)
+        return segment_loader(self.data_dir, self.cfg, self.mb, self.seg_len, segment, self.cache)
 
     def next(self) -> dict:
         seg, pos = divmod(self.k, self.seg_len)
