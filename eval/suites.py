@@ -1,7 +1,7 @@
 """Evaluation suites: `table2` (every baseline, ARMS, every ablation and the Oracle, one invocation)
 and `long` (the same rows on >= 10-minute never-reset streams: retention and memory size over time).
 
-    run_table2(out_dir, ckpt=RUN, episodes=150, rows=None, instructions=None)
+    run_table2(out_dir, ckpt=RUN, episodes=150, rows=None, instructions=None, probe=None)
     run_long(out_dir, ckpt=RUN, minutes=10, ...)
 
 Per row: Online rollouts of `episodes` per family (held-out paraphrases
@@ -9,8 +9,10 @@ unless `eval.split` says otherwise; a user template file with
 `instructions`), the logs (`logs/<row>.jsonl`), the metrics, then
 report.md / metrics.jsonl / plots (eval.report). Rows that differ only in
 their switches (eval.baselines) run as one batched rollout over (row, family,
-episode); their logs are what each row alone would give. Without a checkpoint
-only the Oracle row can run (it needs no trained model).
+episode); their logs are what each row alone would give. The Probe protocol
+(eval.probe) of chosen learned rows (default ARMS and Recognition→Controller)
+goes beside the Online table ("Probe vs Online"). Without a checkpoint only the
+Oracle row can run (it needs no trained model).
 """
 from __future__ import annotations
 
@@ -258,10 +260,56 @@ def evaluate_rows(out_dir: str | Path, *, ckpt: Optional[str] = None, episodes: 
     return RowResults(st, results, extra, failures)
 
 
+def default_probe_rows(rows: Sequence[str]) -> tuple[str, ...]:
+    """The rows probed unless told otherwise: ARMS and Recognition→Controller (the paper's Probe/Online
+    pair: the same front-end, acting with and without the rest of the policy), where requested."""
+    return tuple(r for r in (baselines.ARMS, baselines.RECOGNITION_CONTROLLER) if r in rows)
+
+
+def check_probe_rows(rows: Sequence[str]) -> None:
+    """A clear error for names that are not learned rows of Table 2 (the Oracle acts by itself)."""
+    bad = [r for r in rows if r not in baselines.TABLE2_ROWS or r == baselines.ORACLE]
+    if bad:
+        learned = [r for r in baselines.TABLE2_ROWS if r != baselines.ORACLE]
+        raise ConfigError(f"--probe-rows: expected learned rows of Table 2 ({', '.join(learned)}), got "
+                          f"{', '.join(map(repr, bad))}" + did_you_mean(bad[0], learned))
+
+
+def probe_rows(st: _Setup, out: Path, rows: Sequence[str], families: Sequence[str],
+               instructions: Optional[str] = None, resume: bool = False) -> dict[str, dict]:
+    """The Probe protocol (eval.probe.run_probe: the oracle acts, the row's policy perceives) of each
+    learned row in `rows` on the Online plan's episodes -> {row: probe scores}; each row's scores go to
+    out/logs/<row>.probe.json and, with `resume`, are read back when they cover the same episodes."""
+    import json
+
+    from arms_jax.plumbing.rundir import atomic_write_json
+    from arms_jax.policy import Policy
+    from eval import probe
+    check_probe_rows(rows)
+    want = {"episodes": st.ecfg.episodes_per_family * len(families), "families": "".join(families),
+            "ticks": st.ticks}
+    scores = {}
+    for r in rows:
+        path = out / "logs" / f"{slug(r)}.probe.json"
+        if resume and path.exists():
+            old = json.loads(path.read_text())
+            if all(old.get(k) == v for k, v in want.items()):
+                scores[r] = old
+                continue
+        policy = Policy(baselines.row_config(r, st.cfg.policy), st.cfg.model, st.env.scene.num_slots, st.env.scene)
+        got = probe.run_probe(st.env, policy, _params(st), st.comp, st.ecfg, ticks=st.ticks, batch=st.batch,
+                              families=tuple(families), instructions_path=instructions)
+        scores[r] = {**got, **want}
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(path, scores[r])
+    return scores
+
+
 def write_table2(out_dir: str | Path, parts: Sequence[RowResults], *, ckpt: Optional[str] = None,
                  instructions: Optional[str] = None, families: Sequence[str] = ("A", "B", "C", "D"),
-                 video: bool = True) -> Path:
-    """report.md etc. of the rows in `parts` (in order); meta and videos from the first part."""
+                 video: bool = True, probe: Optional[dict] = None) -> Path:
+    """report.md etc. of the rows in `parts` (in order), with the Probe scores `probe` ({row: scores})
+    beside them; meta and videos from the first part."""
     first = parts[0]
     st = first.setup
     merged = [{k: v for p in parts for k, v in getattr(p, f).items()} for f in ("results", "extra", "failures")]
@@ -272,19 +320,27 @@ def write_table2(out_dir: str | Path, parts: Sequence[RowResults], *, ckpt: Opti
         vid_row = baselines.ARMS if baselines.ARMS in st.rows else st.rows[0]
         vids = video_lib.family_videos(out, st.env, st.comp, st.ecfg, results_row=vid_row,
                                        agent=_agent(st, vid_row, instructions), ticks=st.ticks, families=families)
-    return report.write_report(out, merged[0], meta=_meta(st, ckpt, instructions), extra=merged[1], videos=vids,
-                               failures=merged[2])
+    return report.write_report(out, merged[0], probe=probe, meta=_meta(st, ckpt, instructions), extra=merged[1],
+                               videos=vids, failures=merged[2])
 
 
 def run_table2(out_dir: str | Path, *, ckpt: Optional[str] = None, episodes: Optional[int] = None,
                rows: Optional[Sequence[str]] = None, instructions: Optional[str] = None,
                batch: Optional[int] = None, ticks: Optional[int] = None, families: Sequence[str] = ("A", "B", "C", "D"),
-               video: bool = True, cli_cfg=None, resume: bool = False) -> Path:
+               video: bool = True, cli_cfg=None, resume: bool = False,
+               probe: Optional[Sequence[str]] = None) -> Path:
     """Evaluate every requested row of Table 2 and write the report into `out_dir`; returns report.md.
-    resume: rows already complete in out_dir/logs are read back instead of rerun."""
+    resume: rows already complete in out_dir/logs are read back instead of rerun. probe: the rows
+    whose Probe readouts the report sets beside their Online scores (default `default_probe_rows`;
+    () for none)."""
+    if probe:
+        check_probe_rows(probe)                         # before the rollouts, not after them
     part = evaluate_rows(out_dir, ckpt=ckpt, episodes=episodes, rows=rows, instructions=instructions, batch=batch,
                          ticks=ticks, families=families, cli_cfg=cli_cfg, resume=resume)
-    return write_table2(out_dir, [part], ckpt=ckpt, instructions=instructions, families=families, video=video)
+    which = default_probe_rows(part.setup.rows) if probe is None else tuple(probe)
+    scores = probe_rows(part.setup, Path(out_dir), which, families, instructions, resume) if which else None
+    return write_table2(out_dir, [part], ckpt=ckpt, instructions=instructions, families=families, video=video,
+                        probe=scores)
 
 
 def run_long(out_dir: str | Path, *, ckpt: Optional[str] = None, episodes: Optional[int] = None,

@@ -88,3 +88,34 @@ def test_switchable_rows_as_one_rollout_equal_the_rows_run_alone(tmp_path):
     assert ex2[B.ARMS].get("read_back") and not ex2[fixed].get("read_back") and ex2[fixed]["rollout_rows"] == 1
     name = f"{suites.slug(fixed)}.jsonl"
     assert (tmp_path / "group" / "logs" / name).read_text() == (tmp_path / "seq" / "logs" / name).read_text()
+
+
+def test_probe_rows_are_checked_before_anything_runs():
+    with pytest.raises(ConfigError, match="--probe-rows.*Oracle"):
+        suites.check_probe_rows(["ARMS", "Oracle / Human"])
+    with pytest.raises(ConfigError, match="did you mean 'ARMS'"):
+        suites.run_table2("unused", rows=["ARMS"], probe=["ARM"])
+    assert suites.default_probe_rows(("SwitchVLA", "ARMS", "Oracle / Human")) == ("ARMS",)
+
+
+@pytest.mark.slow
+def test_table2_sets_the_probe_beside_the_online_rows(tmp_path, monkeypatch):
+    """The probe of a learned row (fresh tiny weights: the oracle acts, the policy perceives) is scored,
+    saved beside the row's logs, read back on resume without a rollout, and reported."""
+    from eval import baselines as B
+    from eval import probe
+
+    cfg = config_lib.override(config_lib.preset("tiny"), {"stream.skill_ticks": "6"})
+    st = suites._setup(cfg, None, 1, (B.ORACLE_DECISIONS,), None, 2, 30, ("B",))
+    got = suites.probe_rows(st, tmp_path, (B.ARMS,), ("B",))
+    s = got[B.ARMS]
+    assert s["episodes"] == 1 and s["families"] == "B" and s["ticks"] == 30
+    assert s["primitive"] is None or 0.0 <= s["primitive"] <= 100.0
+    assert (tmp_path / "logs" / "arms.probe.json").exists()
+    monkeypatch.setattr(probe, "run_probe", lambda *a, **k: pytest.fail("resume must read the scores back"))
+    assert suites.probe_rows(st, tmp_path, (B.ARMS,), ("B",), resume=True) == got
+    results, extra, failures, _ = suites._evaluate_rows(st._replace(rows=(B.ORACLE_DECISIONS,)), tmp_path,
+                                                        ("B",), None)
+    part = suites.RowResults(st._replace(rows=(B.ORACLE_DECISIONS,)), results, extra, failures)
+    text = suites.write_table2(tmp_path, [part], families=("B",), video=False, probe=got).read_text()
+    assert "## Probe vs Online" in text and "| ARMS |" in text.split("## Probe vs Online")[1]

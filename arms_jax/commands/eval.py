@@ -25,6 +25,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--instructions", default=None, help="a template file with your own paraphrases "
                    "(the keys of sim_mjx/data/instructions.json)")
     p.add_argument("--no-video", action="store_true", help="skip the MP4s")
+    p.add_argument("--probe-rows", nargs="*", default=None, help="table2: learned rows whose Probe readouts "
+                   "(the oracle acts, the row's policy perceives) go beside the Online table (default: ARMS and "
+                   "Recognition→Controller where run; no names: none)")
     p.add_argument("--resume", action="store_true", help="table2: rows whose logs in --out already hold exactly "
                    "the planned episodes are read back, not rerun (continue an interrupted suite, or rebuild "
                    "the report)")
@@ -61,6 +64,6 @@ def run(args: argparse.Namespace) -> int:
     path = suites.run_table2(args.out, ckpt=args.ckpt, episodes=args.episodes, rows=args.rows,
                              instructions=args.instructions, batch=args.batch, ticks=args.ticks,
                              families=tuple(args.families), video=not args.no_video,
-                             cli_cfg=getattr(args, "cfg", None), resume=args.resume)
+                             cli_cfg=getattr(args, "cfg", None), resume=args.resume, probe=args.probe_rows)
     print(f"report: {path}")
     return 0
