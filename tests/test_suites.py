@@ -56,6 +56,7 @@ def test_table2_resume_reads_complete_rows_back_instead_of_running_them(tmp_path
     assert suites.reusable_logs(tmp_path, "ARMS", ("A",), 2, 1000) is None          # no file: the row runs
 
 
+@pytest.mark.slow   # about 2 min cold; the parts are checked fast in test_policy / test_baselines
 def test_switchable_rows_as_one_rollout_equal_the_rows_run_alone(tmp_path):
     """Two switchable rows (ARMS, Fixed-rate: memory, embodied state and backbone stride differ) run as
     ONE rollout (batch 2 over (row, family B, episode): each batch mixes the rows) write exactly the
