@@ -370,6 +370,9 @@ def evaluate_rows(env, agents: Sequence[Agent], comp: streams.Composer, cfg: Eva
         if keep_runs:
             kept.append(run)
             kept_rows += rows
+    if keep_runs:   # every batch's records and programs, once; each row takes its envs
+        all_records = {k: np.concatenate([k_.records[k] for k_ in kept]) for k in kept[0].records}
+        all_programs = jax.tree.map(lambda *xs: np.concatenate(xs), *[k_.programs for k_ in kept])
     stats = []
     for r in range(R):
         st = {"episodes": len(logs[r]), "ticks": ticks, "seconds": seconds,
@@ -377,8 +380,8 @@ def evaluate_rows(env, agents: Sequence[Agent], comp: streams.Composer, cfg: Eva
               "rollout_rows": R}
         if keep_runs:
             sel = np.asarray(kept_rows) == r
-            st["records"] = {k: np.concatenate([k_.records[k] for k_ in kept])[sel] for k in kept[0].records}
-            st["programs"] = jax.tree.map(lambda *xs: np.concatenate(xs)[sel], *[k_.programs for k_ in kept])
+            st["records"] = {k: v[sel] for k, v in all_records.items()}
+            st["programs"] = jax.tree.map(lambda x: x[sel], all_programs)
         stats.append(st)
     return logs, stats
 

@@ -213,26 +213,26 @@ class StreamCache:
 
     def __init__(self, max_bytes: int):
         self.max_bytes, self.bytes = int(max_bytes), 0
-        self._items: collections.OrderedDict[int, _Stream] = collections.OrderedDict()
+        self._items: collections.OrderedDict[int, tuple[_Stream, int]] = collections.OrderedDict()  # (stream, bytes)
         self._lock = threading.Lock()
 
     def get(self, index: int) -> Optional[_Stream]:
         with self._lock:
-            s = self._items.get(index)
-            if s is not None:
-                self._items.move_to_end(index)
-            return s
+            item = self._items.get(index)
+            if item is None:
+                return None
+            self._items.move_to_end(index)
+            return item[0]
 
     def put(self, s: _Stream) -> None:
         n = _nbytes(s)
         with self._lock:
             if n > self.max_bytes or s.index in self._items:
                 return
-            self._items[s.index] = s
+            self._items[s.index] = (s, n)
             self.bytes += n
             while self.bytes > self.max_bytes:
-                _, old = self._items.popitem(last=False)
-                self.bytes -= _nbytes(old)
+                self.bytes -= self._items.popitem(last=False)[1][1]
 
 
 def decode_frames(jpegs: list[bytes]) -> np.ndarray:

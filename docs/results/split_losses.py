@@ -4,8 +4,8 @@
 
 Reads every N-th batch (16 consecutive ticks) of SPLIT in stream order, un-augmented, with the
 run's config and normalisation; prints one JSON line per checkpoint STEP. Each loss term is pooled
-over the entries that carry its label (sum / weight over the pass, where the run loop's validation
-record averages batch means); the gate adds its accuracy at p = 0.5 on positive and negative
+over the entries that carry its label (sum / weight over the pass, as the run loop's validation
+record does since it pools too; records of older runs averaged batch means); the gate adds its accuracy at p = 0.5 on positive and negative
 guard-ticks (tpr, tnr), the ROC AUC of its logits and the BCE of each stream. --fed also groups the
 train streams' gate BCE by when the run's loader fed them: in the checkpoint segment that ends at
 STEP, only in earlier segments, or never (train.loop.segment_loader: each segment of
