@@ -44,6 +44,9 @@ from sim_mjx.env import State
 from sim_mjx.scene import Scene, _class_table_np, build_scene, slot_model
 
 KINEMATICS = ("host", "jax")
+# run_expert_cpu's default: split the batch in two from this many envs (on 2 cores the split was
+# even at 128 envs and 13 % faster at 256, and slower below; docs/BENCHMARKS.md)
+PIPELINE_MIN_BATCH = 128
 _SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS
 
 
@@ -339,19 +342,22 @@ def concat(trees, axis: int = 0):
 
 def run_expert_cpu(env: CpuDualArmEnv, state: State, commands: ex.Command, ticks: int,
                    expert_state: Optional[ex.ExpertState] = None, kinematics: str = "host",
-                   cfg: ex.ExpertConfig = ex.ExpertConfig(), pipeline: bool = True):
+                   cfg: ex.ExpertConfig = ex.ExpertConfig(), pipeline: Optional[bool] = None):
     """Batched expert rollout on the C path: `ticks` ticks of expert_step -> CpuDualArmEnv.step.
 
     commands: Command [2] or [B,2] (held every tick). expert_state: [B] (default expert_init for all).
     pipeline: split the batch in two halves and step one half in MuJoCo C (a worker thread; rollout
     releases the GIL) while the expert decides for the other, so the C pool and XLA overlap; every
-    env still gets exactly the tick sequence expert -> step. Returns (state, expert_state, trace) with
+    env still gets exactly the tick sequence expert -> step. None: pipeline from PIPELINE_MIN_BATCH
+    envs up (below it the halves' extra calls cost more than the overlap saves). Returns (state, expert_state, trace) with
     trace {"action" f32[T,B,14], "primitive" i32[T,B,2], "event" bool[T,B,2], "qpos" f64[T,B,nq]}.
     """
     B = env.num_envs
     commands = broadcast_commands(commands, B)
     if expert_state is None:
         expert_state = jax.vmap(lambda _: ex.expert_init(env.scene))(jnp.arange(B))
+    if pipeline is None:
+        pipeline = B >= PIPELINE_MIN_BATCH
     groups = [slice(0, B // 2), slice(B // 2, B)] if pipeline and B >= 2 else [slice(0, B)]
     st = [take(state, g) for g in groups]
     es = [take(expert_state, g) for g in groups]

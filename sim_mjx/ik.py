@@ -129,10 +129,6 @@ def fk(g: ArmGeometry, q: jax.Array) -> tuple[jax.Array, jax.Array]:
     return p + r @ g.site_pos, r @ g.site_rot
 
 
-def _wrap(a):
-    return jnp.arctan2(jnp.sin(a), jnp.cos(a))
-
-
 def solve(g: ArmGeometry, pos: jax.Array, pitch: jax.Array, spread: jax.Array, margin: float = 0.01):
     """Joints placing the pinch site at `pos` [3] (world), gripper pitched `pitch` rad below horizontal
     (pi/2 = pointing straight down), fingers closing as close as possible to world direction `spread` [3].
@@ -148,19 +144,26 @@ def solve(g: ArmGeometry, pos: jax.Array, pitch: jax.Array, spread: jax.Array, m
     vr, vz = wr, wz - g.shoulder_z
     la, lb = jnp.hypot(g.upper[0], g.upper[1]), g.forearm
     d = jnp.hypot(vr, vz)
-    cos_d = (d ** 2 - la ** 2 - lb ** 2) / (2 * la * lb)
-    delta = -jnp.arccos(jnp.clip(cos_d, -1.0, 1.0))            # elbow up: forearm turned down from upper arm
-    ang1 = jnp.arctan2(vz, vr) - jnp.arctan2(lb * jnp.sin(delta), la + lb * jnp.cos(delta))
+    cos_d = jnp.clip((d ** 2 - la ** 2 - lb ** 2) / (2 * la * lb), -1.0, 1.0)
+    delta = -jnp.arccos(cos_d)                                  # elbow up: forearm turned down from upper arm
+    sin_d = -jnp.sqrt(jnp.maximum(1.0 - cos_d ** 2, 0.0))       # sin(delta), delta in [-pi, 0]
+    ang1 = jnp.arctan2(vz, vr) - jnp.arctan2(lb * sin_d, la + lb * cos_d)
     alpha = jnp.arctan2(g.upper[1], g.upper[0])                 # upper-arm direction at shoulder = 0
     # a positive rotation about the +y axis pitches the link's x axis down (counter-clockwise angle -theta)
     shoulder = alpha - ang1
     elbow = -delta - alpha
     wrist_angle = pitch - shoulder - elbow
     q0 = jnp.stack([waist, shoulder, elbow, 0.0 * waist, wrist_angle, 0.0 * waist])
-    _, rot0 = fk(g, q0)
-    # wrist_rotate turns the finger axis (site y) about the gripper axis (site x): y cos + z sin
-    rot6 = jnp.arctan2(spread @ rot0[:, 2], spread @ rot0[:, 1])
-    rot6 = _wrap(2.0 * rot6) / 2.0                              # the two fingers are symmetric: |rot6| <= pi/2
+    # With forearm_roll = wrist_rotate = 0 the gripper's rotation is the waist's turn times one turn
+    # by shoulder + elbow + wrist_angle = pitch about the common horizontal axis (arm_geometry
+    # checks the chain has that shape): fk(g, q0)'s rotation without the chain product. The spread
+    # side is pitch-independent, so solve_steepest's vmap over pitches computes it once.
+    u = (spread @ g.base_rot) @ _axis_rot(g.axis[0], waist)     # spread in the waist-turned frame [3]
+    yz = _axis_rot(g.axis[1], pitch) @ g.site_rot[:, 1:]        # site y, z axes in that frame [3,2]
+    # wrist_rotate turns the finger axis (site y) about the gripper axis (site x): y cos + z sin;
+    # the two fingers are symmetric, so the angle is folded into (-pi/2, pi/2]
+    a, b = u @ yz[:, 1], u @ yz[:, 0]
+    rot6 = jnp.arctan2(jnp.where(b < 0, -a, a), jnp.abs(b))
     q = q0.at[5].set(rot6)
     in_reach = d < la + lb - margin
     in_range = jnp.all((q >= g.q_lo) & (q <= g.q_hi))

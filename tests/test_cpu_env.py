@@ -158,7 +158,7 @@ def expert_run():
     rest = ex.stack_commands(idle, idle)
     s, es, _ = cpu_env.run_expert_cpu(env, s, rest, expert_eval.SETTLE_TICKS)
     ticks = ex.ExpertConfig().schedule_ticks + 20
-    s2, es2, trace = cpu_env.run_expert_cpu(env, s, cmds, ticks, expert_state=es)
+    s2, es2, trace = cpu_env.run_expert_cpu(env, s, cmds, ticks, expert_state=es, pipeline=True)
     yield env, s, es, cmds, s2, es2, trace, names, bins
     env.close()
 

@@ -61,6 +61,12 @@ def test_ik_reaches_pose_in_mujoco(arm):
         np.testing.assert_allclose(p_ref, pos, atol=1e-5)
         # gripper axis (site x) pitched `pitch` below the horizontal
         assert abs(np.arcsin(-r_ref[2, 0]) - pitch) < 1e-4
+        # the finger axis (site y) as close to the spread as any wrist_rotate gets it (MuJoCo's frames)
+        best = 0.0
+        for w in np.linspace(-np.pi, np.pi, 721):
+            best = max(best, abs(_mj_site(sc, arm, np.r_[np.asarray(q[:5], np.float64), w])[1][:, 1] @ spread))
+        assert abs(r_ref[:, 1] @ spread) > best - 1e-4
+        assert abs(float(q[5])) <= np.pi / 2 + 1e-6
     # pointing straight down, the finger axis (site y) can match any horizontal spread (up to sign)
     pos = np.array([x0, 0.28, 0.05], np.float32)
     for yaw in (0.3, 1.2, 2.5):
