@@ -12,7 +12,7 @@ from arms_jax.plumbing.errors import DataError
 from train import dataset as ds
 from train import mcap_io
 from train.config import DataConfig
-from train.data import KIND_IDS, Loader, StreamCache, Visit, plan_visits
+from train.data import KIND_IDS, Loader, StreamCache, Visit, plan_visits, text_encoder
 from train.synthetic import synthetic_record
 
 N, T = 6, 40
@@ -59,7 +59,7 @@ def test_every_field_matches_a_direct_read(dset, streams):
         batches = list(L)
         ids = L.stream_ids
         vocab = L.vocab
-        enc = L.encode
+        enc = text_encoder()
     H, F, S, I, K = CFG.horizon, CFG.frames, CFG.frame_stride, CFG.max_instructions, CFG.history
     for b in batches:
         for i in np.flatnonzero(b["valid"]):
@@ -178,9 +178,11 @@ def _order(dset, cfg, seed, n=6):
 
 
 def test_deterministic_by_seed_whatever_the_workers(dset):
+    """Decode threads or processes, shards read in processes: the same batches."""
     ref = _order(dset, CFG, seed=3)
     for cfg in (dataclasses.replace(CFG, workers=2, worker_kind="thread"),
-                dataclasses.replace(CFG, workers=1, worker_kind="process")):
+                dataclasses.replace(CFG, workers=1, worker_kind="process"),
+                dataclasses.replace(CFG, read_processes=2)):
         got = _order(dset, cfg, seed=3)
         for (s0, t0, r0), (s1, t1, r1) in zip(ref, got):
             np.testing.assert_array_equal(s0, s1)

@@ -31,6 +31,7 @@ class DataConfig:
     workers: int = ranged(2, lo=0)                       # JPEG-decode workers (0: in the caller)
     worker_kind: str = one_of("thread", ("thread", "process"))
     prefetch: int = ranged(4, lo=1)                      # batches decoded ahead
+    read_processes: int = ranged(0, lo=0)                # shards read + parsed in this many processes (0: one thread)
     strict: bool = False                                 # a bad shard fails the run instead of being skipped
     # Normalisation statistics (train/normalize.py): rows kept for exact quantiles.
     norm_reservoir: int = ranged(100_000, lo=1)
@@ -153,8 +154,10 @@ PRESETS: dict[str, TrainConfig] = {
 
 DATA_PRESETS: dict[str, DataConfig] = {
     "tiny": DataConfig(streams=8, horizon=10, shuffle_buffer=256, resident_streams=4, workers=1),
-    "small": DataConfig(streams=200, decision_fraction=0.25),
-    "compact": DataConfig(streams=200, decision_fraction=0.25),
-    "base": DataConfig(streams=1000, decision_fraction=0.25),
-    "pi05": DataConfig(streams=1000, decision_fraction=0.25),
+    # GPU-sized runs read shards in 4 processes: one thread parses ~600 samples/s of 128-sample
+    # visits, half what `small` trains at on one H100 (docs/BENCHMARKS.md "Data loader")
+    "small": DataConfig(streams=200, decision_fraction=0.25, read_processes=4),
+    "compact": DataConfig(streams=200, decision_fraction=0.25, read_processes=4),
+    "base": DataConfig(streams=1000, decision_fraction=0.25, read_processes=4),
+    "pi05": DataConfig(streams=1000, decision_fraction=0.25, read_processes=4),
 }

@@ -12,8 +12,9 @@ at a time, their ticks interleaved at random into a shuffle buffer of
 where an arm begins a task, come round again until they are about that fraction of
 its ticks: `decision_repeats`); the same seed gives the same batches whatever the worker
 count or kind. JPEG decoding runs in background workers (threads: OpenCV releases
-the GIL; or processes), `prefetch` batches ahead; shard files are read ahead on a
-separate thread.
+the GIL; or processes), `prefetch` batches ahead; shard files are read and parsed
+ahead on a separate thread, or in `read_processes` processes (parsing an MCAP shard
+is Python-bound, about 0.3 s per 1000 ticks on one core).
 
 A shard that fails its checksum or cannot be read is skipped with a warning and
 counted (`Loader.skipped`), or raises DataError with `strict`.
@@ -197,6 +198,30 @@ def _prepare(path: Path, entry: dict, index: int, cfg: DataConfig, vocab: dict[s
         query=_queries(sh.meta, instr))
 
 
+def _reader_process_init() -> None:
+    """A reader process computes on the CPU only: the recall queries are parsed with jax.numpy, and a
+    process that opened the accelerator would claim its memory beside the training process."""
+    import jax
+    jax.config.update("jax_platforms", "cpu")
+
+
+def _read_stream(path: Path, entry: dict, index: int, cfg: DataConfig, vocab: dict[str, dict[str, int]],
+                 image_shape: tuple, label_specs: dict) -> tuple[int, "_Stream | DataError"]:
+    """(index, the prepared stream) of one shard, checked against the split's frame shape and label
+    specs; (index, DataError) if it cannot be used. Top level, so reader processes can run it."""
+    try:
+        s = _prepare(path, entry, index, cfg, vocab, text_encoder())
+        if s.jpeg and mcap_io.decode_jpeg(s.jpeg[0]).shape != image_shape:
+            raise DataError(f"{path}: frames are not {image_shape} like the rest of the split")
+        for n, (shape, dt) in label_specs.items():
+            got = s.labels.get(n)
+            if got is None or got.shape[1:] != shape or got.dtype.name != dt:
+                raise DataError(f"{path}: label {n!r} is not {dt}{list(shape)} like the rest of the split")
+        return index, s
+    except DataError as err:
+        return index, err  # reported by the sampler, in order
+
+
 def _nbytes(s: _Stream) -> int:
     arrays = [s.proprio, s.action, *s.labels.values(), s.instr_ids, s.instr_mask, s.ev]
     return sum(len(b) for b in s.jpeg) + sum(a.nbytes for a in arrays) + (0 if s.seg is None else s.seg.nbytes)
@@ -305,13 +330,15 @@ class Loader:
             classes |= set(e["summary"].get("event_classes", {}))
         self.vocab = {"verb": {v: i for i, v in enumerate(sorted(verbs))},
                       "obj_class": {c: i for i, c in enumerate(sorted(classes))}}
-        self.encode = text_encoder()
+        self._inflight: dict[int, cf.Future] = {}  # stream index -> its read, until taken
         self.skipped = 0
         self.bad_shards: dict[str, str] = {}
         self.epoch = 0
         self._rng = np.random.default_rng(self.seed)
         self._decoder = self._make_decoder()
-        self._reader = cf.ThreadPoolExecutor(1, thread_name_prefix="arms-shard-read")
+        self._reader = (cf.ProcessPoolExecutor(cfg.read_processes, mp_context=multiprocessing.get_context("spawn"),
+                                               initializer=_reader_process_init)
+                        if cfg.read_processes else cf.ThreadPoolExecutor(1, thread_name_prefix="arms-shard-read"))
         self._batches = self._batch_iter()
 
     # -- shapes
@@ -369,24 +396,19 @@ class Loader:
 
     # -- sampling order
 
-    def _load(self, i: int) -> tuple[int, "_Stream | DataError"]:
-        e = self.entries[i]
-        path = self.dir / e["file"]
+    def _load(self, i: int) -> cf.Future:
+        """A future of (i, prepared stream or DataError): from the cache, else read by the reader pool."""
         if self.cache is not None and (s := self.cache.get(i)) is not None:
-            return i, s
-        try:
-            s = _prepare(path, e, i, self.cfg, self.vocab, self.encode)
-            if s.jpeg and mcap_io.decode_jpeg(s.jpeg[0]).shape != self.image_shape:
-                raise DataError(f"{path}: frames are not {self.image_shape} like the rest of the split")
-            for n, (shape, dt) in self.label_specs.items():
-                got = s.labels.get(n)
-                if got is None or got.shape[1:] != shape or got.dtype.name != dt:
-                    raise DataError(f"{path}: label {n!r} is not {dt}{list(shape)} like the rest of the split")
-            if self.cache is not None:
-                self.cache.put(s)
-            return i, s
-        except DataError as err:
-            return i, err  # reported by the sampler, in order
+            done: cf.Future = cf.Future()
+            done.set_result((i, s))
+            return done
+        if (fut := self._inflight.get(i)) is not None:  # read ahead already (a stream visited twice in a row)
+            return fut
+        e = self.entries[i]
+        fut = self._reader.submit(_read_stream, self.dir / e["file"], e, i, self.cfg, self.vocab,
+                                  self.image_shape, self.label_specs)
+        self._inflight[i] = fut
+        return fut
 
     def _streams_of_epoch(self) -> Iterator[tuple[_Stream, Optional[Visit]]]:
         """Good streams of one epoch in (seeded) order, each with its visit (None: all its ticks);
@@ -400,9 +422,9 @@ class Loader:
         if not plan:
             raise DataError(f"{self.dir}: no readable streams left ({self.skipped} bad shards skipped)")
         pending = collections.deque()
-        ahead = max(1, min(2, self.cfg.resident_streams))
+        ahead = max(1, min(2, self.cfg.resident_streams), self.cfg.read_processes)
         for i, v in plan:
-            pending.append((self._reader.submit(self._load, i), v))
+            pending.append((self._load(i), v))
             if len(pending) > ahead:
                 yield from self._take(*pending.popleft())
         while pending:
@@ -424,6 +446,10 @@ class Loader:
 
     def _take(self, fut: cf.Future, visit: Optional[Visit]) -> Iterator[tuple[_Stream, Optional[Visit]]]:
         i, s = fut.result()
+        if self._inflight.get(i) is fut:
+            del self._inflight[i]
+        if self.cache is not None and isinstance(s, _Stream):
+            self.cache.put(s)
         if isinstance(s, DataError):
             if self.strict:
                 raise s

@@ -30,6 +30,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=float, default=6.0, help="timed seconds per setup")
     p.add_argument("--setups", default="0,thread:1,thread:2,process:2",
                    help="comma list: 0 (decode in the caller), thread:N, process:N")
+    p.add_argument("--visit-ticks", type=int, default=0,
+                   help="read streams in visits of this many samples, as a training run does "
+                        "(train.data.plan_visits; no stream cache, so every visit reads its shard: the "
+                        "case of a dataset larger than data.stream_cache_mb); 0: whole streams in turn")
+    p.add_argument("--read-processes", default="0",
+                   help="comma list of data.read_processes values to time (0: shards read on one thread)")
     p.add_argument("--train-steps-per-s", type=float, default=None,
                    help="measured train steps/s of the target GPU (fills in the ratio)")
     p.add_argument("--out", default="bench_out", help="where data.md / data.jsonl go")
@@ -49,9 +55,9 @@ def _setups(text: str) -> list[tuple[str, int]]:
     return out
 
 
-def _time_loader(data_dir: Path, cfg, batch_size: int, seconds: float) -> dict:
+def _time_loader(data_dir: Path, cfg, batch_size: int, seconds: float, visits=None) -> dict:
     from train.data import Loader
-    with Loader(data_dir, cfg, batch_size=batch_size, seed=0) as loader:
+    with Loader(data_dir, cfg, batch_size=batch_size, seed=0, visits=visits) as loader:
         for _ in range(2):  # warm-up: worker start, first shards read
             next(loader)
         n, t0 = 0, time.perf_counter()
@@ -100,16 +106,32 @@ def run(args: argparse.Namespace) -> int:
               f"{args.frames} frame(s)/sample; os.cpu_count() = {os.cpu_count()}.\n")
     rows = []
     base = DataConfig(frames=args.frames, shuffle_buffer=4096, resident_streams=4, prefetch=4)
+    visits = None
+    if args.visit_ticks > 0:
+        from train.data import plan_visits
+        base = dataclasses.replace(base, visit_ticks=args.visit_ticks)
+        ticks = [e["ticks"] for e in ds.select(index, "train")]
+        # Segments as in a run whose checkpoint interval covers a small part of an epoch (half as
+        # many samples as one slice per stream), so a visit is about one slice; as many segments as
+        # any timed run needs (the loader stops when the plan ends, not the clock).
+        seg = max(args.visit_ticks, args.visit_ticks * len(ticks) // 2)
+        visits = [v for k in range(max(1, 20 * sum(ticks) // seg))
+                  for v in plan_visits(ticks, seg, base, seed=0, segment=k)]
+        header += (f"Visits: {seg}-sample segments of {args.visit_ticks}-sample slices over {len(ticks)} "
+                   f"streams ({len(visits) / (20 * sum(ticks) / args.visit_ticks):.2f} visits per slice), "
+                   "no stream cache (every visit reads and parses its shard).\n")
     for kind, n in _setups(args.setups):
-        cfg = dataclasses.replace(base, workers=n, worker_kind=kind)
-        r = _time_loader(data_dir, cfg, args.batch_size, args.seconds)
-        row = {"workers": f"{kind}:{n}" if n else "0 (caller)", "samples_per_s": r["samples_per_s"],
-               "batches": r["batches"], "seconds": r["seconds"],
-               "max_train_steps_per_s_fed": r["samples_per_s"] / args.batch_size}
-        if args.train_steps_per_s:
-            row["ratio_loader_over_gpu"] = r["samples_per_s"] / (args.batch_size * args.train_steps_per_s)
-        rows.append(row)
-        print(row)
+        for rp in [int(x) for x in args.read_processes.split(",")]:
+            cfg = dataclasses.replace(base, workers=n, worker_kind=kind, read_processes=rp)
+            r = _time_loader(data_dir, cfg, args.batch_size, args.seconds, visits)
+            row = {"workers": f"{kind}:{n}" if n else "0 (caller)", "read_processes": rp,
+                   "visit_ticks": args.visit_ticks, "samples_per_s": r["samples_per_s"],
+                   "batches": r["batches"], "seconds": r["seconds"],
+                   "max_train_steps_per_s_fed": r["samples_per_s"] / args.batch_size}
+            if args.train_steps_per_s:
+                row["ratio_loader_over_gpu"] = r["samples_per_s"] / (args.batch_size * args.train_steps_per_s)
+            rows.append(row)
+            print(row)
     header += ("\nRatio = samples_per_s / (batch_size * train_steps_per_s); >= 1 keeps the step fed. "
                "`max_train_steps_per_s_fed` is the train-step rate at which the ratio is 1.\n")
     write_results(args.out, "data", rows, header=header)
