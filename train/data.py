@@ -330,6 +330,7 @@ class Loader:
             classes |= set(e["summary"].get("event_classes", {}))
         self.vocab = {"verb": {v: i for i, v in enumerate(sorted(verbs))},
                       "obj_class": {c: i for i, c in enumerate(sorted(classes))}}
+        self.encode = text_encoder()  # the instruction encoder the shard reads use (readers call their own)
         self._inflight: dict[int, cf.Future] = {}  # stream index -> its read, until taken
         self.skipped = 0
         self.bad_shards: dict[str, str] = {}
