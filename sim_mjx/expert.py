@@ -12,7 +12,8 @@ by a minimum-jerk blend from K[i]. The keyframes come from `sim_mjx.ik`
 (closed form), so the expert always knows its whole remaining trajectory:
 `plan[h]` is exactly what it will emit h ticks from now if nothing unexpected
 happens. It stays reactive where it matters: the object pose is re-read every
-tick until the fingers start to close (so not-yet-started keyframes follow it),
+tick until the fingers start to close (so not-yet-started keyframes follow it,
+and `sim_mjx.grasp` keeps the open fingers off any object beside it),
 and after lift and after transport it checks the object is still in the hand;
 if not, it starts over (up to `max_retries`), then gives up and retreats.
 
@@ -35,7 +36,7 @@ import numpy as np
 
 from arms_jax.plumbing.errors import ConfigError
 from arms_jax.plumbing.sections import check_section, ranged
-from sim_mjx import ik, objects, precision
+from sim_mjx import grasp, ik, objects, precision
 from sim_mjx.scene import Scene
 
 PRIMITIVES = ("idle", "reach", "grasp", "lift", "transport", "place", "release", "retreat")
@@ -116,7 +117,8 @@ class ArmState:
 
     busy: executing a command; tau: ticks since it started; keys [9,7]: joint+gripper keyframes;
     last_id: id of the last accepted command; slot, target [3], target_axis [2], verb: the latched command;
-    obj_pos [3], obj_top, obj_bottom, spread [3]: latched object geometry (until the fingers close);
+    obj_pos [3] (the grasp point), obj_top, obj_bottom, spread [3], opening (finger travel, m): the
+    latched grasp (until the fingers close; `sim_mjx.grasp` moves it off a neighbouring object);
     retries: restarts used; aborted: gave up (no completion event).
     """
     busy: jax.Array
@@ -131,6 +133,7 @@ class ArmState:
     obj_top: jax.Array
     obj_bottom: jax.Array
     spread: jax.Array
+    opening: jax.Array
     retries: jax.Array
     aborted: jax.Array
 
@@ -190,6 +193,9 @@ class _Constants:
     palm_back: float              # palm front face behind the pinch point, along the gripper axis (m)
     tip_ahead: float              # finger tips ahead of the pinch point (m)
     cup: np.ndarray               # [V,3] hull vertices (for the vertical extent of hull objects)
+    pad_offset: float             # finger pad centre beyond the finger's travel, across the fingers (m)
+    pad_radius: float             # finger pad half width, seen from above (m)
+    full_open: float              # finger travel from closed to fully open (m)
 
 
 @functools.lru_cache(maxsize=8)
@@ -207,7 +213,9 @@ def _constants(scene: Scene) -> _Constants:
         slot_body=np.asarray(scene.slot_body), slot_geom=np.asarray(scene.slot_geom),
         slot_kind=np.array([objects.KINDS.index(k) for k in scene.slot_kind], np.int32),
         palm_back=site_x - palm_front, tip_ahead=tip - site_x,
-        cup=np.asarray(objects.cup_vertices(), np.float32))
+        cup=np.asarray(objects.cup_vertices(), np.float32),
+        pad_offset=float(abs(m.geom_pos[pad, 1])), pad_radius=float(m.geom_size[pad, 2]),
+        full_open=float(scene.finger_travel))
 
 
 def expert_init(scene: Scene, q14=None) -> ExpertState:
@@ -221,6 +229,7 @@ def expert_init(scene: Scene, q14=None) -> ExpertState:
         slot=jnp.zeros((2,), jnp.int32), target=jnp.zeros((2, 3)), target_axis=jnp.zeros((2, 2)),
         verb=jnp.zeros((2,), jnp.int32),
         obj_pos=jnp.zeros((2, 3)), obj_top=z, obj_bottom=z, spread=jnp.zeros((2, 3)),
+        opening=jnp.full((2,), scene.finger_travel, jnp.float32),
         retries=jnp.zeros((2,), jnp.int32), aborted=jnp.zeros((2,), bool))
     return ExpertState(arms=arms, tick=jnp.zeros((), jnp.int32))
 
@@ -246,15 +255,18 @@ def _target_at(keys, cum, dur, tau):
 # ---- object geometry -----------------------------------------------------------------------------
 
 def _object_geometry(c: _Constants, mjx_model, data, slot, g: ik.ArmGeometry):
-    """Latchable facts about the object in `slot`: centre [3], top and bottom heights, finger direction [3].
+    """Latchable facts about the object in `slot`: (centre [3], grasp point [3], top and bottom
+    heights, finger direction [3], finger opening (m)).
 
     The finger closing direction is horizontal: across a box's narrower side, across a capsule's
-    axis, and for round objects perpendicular to the arm's reach (so wrist_rotate stays near 0).
+    axis, and for round objects perpendicular to the arm's reach (so wrist_rotate stays near 0);
+    `grasp.choose` changes it, the grasp point or the opening only where the open fingers would
+    land on another object.
     """
-    body, geom = jnp.asarray(c.slot_body)[slot], jnp.asarray(c.slot_geom)[slot]
+    bodies, geoms = jnp.asarray(c.slot_body), jnp.asarray(c.slot_geom)
     kind = jnp.asarray(c.slot_kind)[slot]
-    pos, rot = data.xpos[body], data.xmat[body].reshape(3, 3)
-    size = mjx_model.geom_size[geom]
+    pos, rot = data.xpos[bodies[slot]], data.xmat[bodies[slot]].reshape(3, 3)
+    size = mjx_model.geom_size[geoms[slot]]
     # vertical half extent per kind, for any orientation
     half_box = jnp.abs(rot[2]) @ size
     half_cap = size[0] + size[1] * jnp.abs(rot[2, 2])
@@ -280,7 +292,19 @@ def _object_geometry(c: _Constants, mjx_model, data, slot, g: ik.ArmGeometry):
     cap_axis = horizontal(rot[:, 2])
     cap_dir = jnp.where(jnp.abs(rot[2, 2]) > 0.7, natural, jnp.array([-cap_axis[1], cap_axis[0], 0.0]))
     spread = jnp.select([kind == kinds.index("box"), kind == kinds.index("capsule")], [box_dir, cap_dir], natural)
-    return pos, pos[2] + top, pos[2] - bottom, spread
+
+    # the neighbours' footprints, and the target's own extent along and across the fingers
+    all_rot = data.xmat[bodies].reshape(-1, 3, 3)
+    cup_r = float(np.linalg.norm(c.cup[:, :2], axis=1).max())
+    others = grasp.footprints(jnp.asarray(c.slot_kind), data.xpos[bodies], all_rot,
+                              mjx_model.geom_size[geoms], cup_r)
+    half_axis = others[1][slot]
+    across = jnp.select([kind == kinds.index("box"), kind == kinds.index("hull")],
+                        [jnp.abs(spread @ rot) @ size, cup_r], size[0])
+    skip = jnp.arange(bodies.shape[0]) == slot
+    grasp_p, spread, opening = grasp.choose(kind, pos, spread, half_axis, across, others, skip, c.full_open,
+                                            c.pad_offset, c.pad_radius)
+    return pos, grasp_p, pos[2] + top, pos[2] - bottom, spread, opening
 
 
 # ---- one arm -------------------------------------------------------------------------------------
@@ -313,7 +337,9 @@ def _keyframes(cfg: ExpertConfig, c: _Constants, g: ik.ArmGeometry, st: ArmState
     q_place, _, _ = ik.solve_steepest(g, st.target.at[2].add(hang + cfg.release_clearance), place_spread,
                                       pitches)
     joints = jnp.stack([q_pre, q_grasp, q_grasp, q_lift, q_over, q_place, q_place, home7[:6]])
-    return jnp.concatenate([joints, jnp.asarray(_GRIP_END)[:, None]], axis=1)
+    # open to the latched opening on the way down (full open unless grasp.choose narrowed it)
+    grip = jnp.asarray(_GRIP_END).at[:2].multiply(st.opening / c.full_open)
+    return jnp.concatenate([joints, grip[:, None]], axis=1)
 
 
 def _arm_step(cfg: ExpertConfig, c: _Constants, mjx_model, data, arm, g, st: ArmState, cmd: Command,
@@ -336,11 +362,12 @@ def _arm_step(cfg: ExpertConfig, c: _Constants, mjx_model, data, arm, g, st: Arm
 
     # watch the object until the fingers start closing
     seg = _segment_at(cum, st.tau)
-    pos, top, bottom, spread = _object_geometry(c, mjx_model, data, st.slot, g)
+    pos, grasp_p, top, bottom, spread, opening = _object_geometry(c, mjx_model, data, st.slot, g)
     watch = st.busy & (seg <= _DESCEND) & (st.tau < cum[_CLOSE])
     st = dataclasses.replace(
-        st, obj_pos=jnp.where(watch, pos, st.obj_pos), obj_top=jnp.where(watch, top, st.obj_top),
-        obj_bottom=jnp.where(watch, bottom, st.obj_bottom), spread=jnp.where(watch, spread, st.spread))
+        st, obj_pos=jnp.where(watch, grasp_p, st.obj_pos), obj_top=jnp.where(watch, top, st.obj_top),
+        obj_bottom=jnp.where(watch, bottom, st.obj_bottom), spread=jnp.where(watch, spread, st.spread),
+        opening=jnp.where(watch, opening, st.opening))
 
     # refresh keyframes not yet started (K[k] for k > seg): continuous, since K[seg] stays put
     fresh = _keyframes(cfg, c, g, st, home7)

@@ -59,11 +59,15 @@ def fake_rollout(program, seed: int, ticks: int) -> oracle.TickRecord:
         depth=rng.random((T, HW, HW)).astype(np.float16), seg=np.tile(seg, (T, 1, 1)))
 
 
+# what oracle.init reads of a Scene (an initial oracle state for shard tests, no physics)
+_STATE_SCENE = type("S", (), {"home_qpos14": np.zeros(14), "finger_travel": 0.05})()
+
+
 def make_dataset(path: Path, streams_n: int = 5, ticks: int = 40) -> Path:
     """`streams_n` shards written by `train.build.to_record` (families A..D in turn; B and C hold a recall)."""
     cfg = config.to_dict(config.preset("tiny"))
     comp = composer(ticks)
-    os = jax.tree.map(np.asarray, oracle.init(type("S", (), {"home_qpos14": np.zeros(14)})()))
+    os = jax.tree.map(np.asarray, oracle.init(_STATE_SCENE))
     for i in range(streams_n):
         prog = jax.tree.map(np.asarray, streams.compose(build.stream_key(0, i), build.stream_family(i), comp))
         rec = build.to_record(i, 0, prog, fake_rollout(prog, i, ticks), os, cfg)
@@ -100,5 +104,5 @@ def random_tick_record(seed: int, T: int, S: int, H: int, W: int, ev_valid: np.n
         arm_speed=rng.random((T, 2)).astype(np.float32), paused=np.zeros((T, 2), bool),
         rgb=rng.integers(0, 255, (T, H, W, 3), dtype=np.uint8),
         depth=rng.random((T, H, W)).astype(np.float16), seg=rng.integers(-6, S, (T, H, W)).astype(np.int32))
-    os = jax.tree.map(np.asarray, oracle.init(type("S", (), {"home_qpos14": np.zeros(14)})()))
+    os = jax.tree.map(np.asarray, oracle.init(_STATE_SCENE))
     return rec, os
