@@ -301,7 +301,9 @@ def _object_geometry(c: _Constants, mjx_model, data, slot, g: ik.ArmGeometry):
     half_axis = others[1][slot]
     across = jnp.select([kind == kinds.index("box"), kind == kinds.index("hull")],
                         [jnp.abs(spread @ rot) @ size, cup_r], size[0])
-    skip = jnp.arange(bodies.shape[0]) == slot
+    # the target itself, and objects well above its top (in the other hand, or parked) are not in
+    # the way of fingers going down to it
+    skip = (jnp.arange(bodies.shape[0]) == slot) | (data.xpos[bodies][:, 2] > pos[2] + top + grasp.ABOVE)
     grasp_p, spread, opening = grasp.choose(kind, pos, spread, half_axis, across, others, skip, c.full_open,
                                             c.pad_offset, c.pad_radius)
     return pos, grasp_p, pos[2] + top, pos[2] - bottom, spread, opening

@@ -16,7 +16,8 @@ clear every other object by `CLEAR`:
 Each object's horizontal footprint is a segment with a radius (a sphere: a point;
 a capsule: its axis; a box: its longest horizontal half axis, with the next one
 as radius; a cup: its rim radius), and a finger pad a disc of its half width at
-its centre. Pure functions of one env (vmap over envs); no Python control flow
+its centre; objects centred `ABOVE` over the target's top (in the other hand,
+parked) are not counted. Pure functions of one env (vmap over envs); no Python control flow
 on traced values.
 """
 from __future__ import annotations
@@ -29,6 +30,7 @@ from sim_mjx import objects
 
 CLEAR = 0.003     # m of pad clearance that keeps the default grasp
 MARGIN = 0.012    # m between a pre-shaped pad's inner face and the object, per side
+ABOVE = 0.08      # m: objects centred this far above the target's top are not in the fingers' way
 TURNS = np.deg2rad(np.arange(0, 180, 30))        # finger-line turns tried for round objects
 SHIFTS = (0.0, 0.5, -0.5)                        # grasp-point moves, in long-axis half lengths
 

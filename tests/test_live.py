@@ -15,6 +15,7 @@ import pytest
 
 from arms_jax import config
 from sim_mjx import oracle, streams
+from sim_mjx.scene import FINGER_TRAVEL
 from tests.train_fixtures import DATA, composer, fake_rollout, tiny_cfg
 from train import build, live, mcap_io
 from train import dataset as ds
@@ -29,7 +30,7 @@ def fake(tmp_path_factory):
     path = tmp_path_factory.mktemp("live_ds")
     cfg = config.to_dict(config.preset("tiny"))
     comp = composer(TICKS)
-    os_ = jax.tree.map(np.asarray, oracle.init(types.SimpleNamespace(home_qpos14=np.zeros(14))))
+    os_ = jax.tree.map(np.asarray, oracle.init(types.SimpleNamespace(home_qpos14=np.zeros(14), finger_travel=FINGER_TRAVEL)))
     progs, recs = [], []
     for i in range(NSTREAMS):
         prog = jax.tree.map(np.asarray, streams.compose(build.stream_key(0, i), build.stream_family(i), comp))
@@ -139,7 +140,7 @@ def test_aggregate_buffer_is_a_bounded_ring(fake):
 
 def test_sync_rebuilds_the_bookkeeping_from_the_rollout():
     from train import dagger
-    scene = types.SimpleNamespace(home_qpos14=np.zeros(14))
+    scene = types.SimpleNamespace(home_qpos14=np.zeros(14), finger_travel=FINGER_TRAVEL)
     prog = streams.compose(build.stream_key(0, 0), 0, composer(TICKS))   # family A: foreground + guard
     sh = dagger.shadow_init(scene)
     o = sh.os

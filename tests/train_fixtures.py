@@ -8,6 +8,7 @@ import numpy as np
 
 from arms_jax import config
 from sim_mjx import objects, oracle, streams
+from sim_mjx.scene import FINGER_TRAVEL
 from train import build, dataset as ds, mcap_io
 
 # Short instructions and history keep the prefix (and the compile) small.
@@ -60,7 +61,7 @@ def fake_rollout(program, seed: int, ticks: int) -> oracle.TickRecord:
 
 
 # what oracle.init reads of a Scene (an initial oracle state for shard tests, no physics)
-_STATE_SCENE = type("S", (), {"home_qpos14": np.zeros(14), "finger_travel": 0.05})()
+_STATE_SCENE = type("S", (), {"home_qpos14": np.zeros(14), "finger_travel": FINGER_TRAVEL})()
 
 
 def make_dataset(path: Path, streams_n: int = 5, ticks: int = 40) -> Path:
