@@ -195,6 +195,7 @@ class _Constants:
     cup: np.ndarray               # [V,3] hull vertices (for the vertical extent of hull objects)
     pad_offset: float             # finger pad centre beyond the finger's travel, across the fingers (m)
     pad_radius: float             # finger pad half width, seen from above (m)
+    cup_radius: float             # a hull object's rim radius, seen from above (m)
     full_open: float              # finger travel from closed to fully open (m)
 
 
@@ -215,6 +216,7 @@ def _constants(scene: Scene) -> _Constants:
         palm_back=site_x - palm_front, tip_ahead=tip - site_x,
         cup=np.asarray(objects.cup_vertices(), np.float32),
         pad_offset=float(abs(m.geom_pos[pad, 1])), pad_radius=float(m.geom_size[pad, 2]),
+        cup_radius=float(np.linalg.norm(objects.cup_vertices()[:, :2], axis=1).max()),
         full_open=float(scene.finger_travel))
 
 
@@ -294,16 +296,15 @@ def _object_geometry(c: _Constants, mjx_model, data, slot, g: ik.ArmGeometry):
     spread = jnp.select([kind == kinds.index("box"), kind == kinds.index("capsule")], [box_dir, cap_dir], natural)
 
     # the neighbours' footprints, and the target's own extent along and across the fingers
-    all_rot = data.xmat[bodies].reshape(-1, 3, 3)
-    cup_r = float(np.linalg.norm(c.cup[:, :2], axis=1).max())
-    others = grasp.footprints(jnp.asarray(c.slot_kind), data.xpos[bodies], all_rot,
-                              mjx_model.geom_size[geoms], cup_r)
+    all_pos = data.xpos[bodies]
+    others = grasp.footprints(jnp.asarray(c.slot_kind), all_pos, data.xmat[bodies].reshape(-1, 3, 3),
+                              mjx_model.geom_size[geoms], c.cup_radius)
     half_axis = others[1][slot]
     across = jnp.select([kind == kinds.index("box"), kind == kinds.index("hull")],
-                        [jnp.abs(spread @ rot) @ size, cup_r], size[0])
+                        [jnp.abs(spread @ rot) @ size, c.cup_radius], size[0])
     # the target itself, and objects well above its top (in the other hand, or parked) are not in
     # the way of fingers going down to it
-    skip = (jnp.arange(bodies.shape[0]) == slot) | (data.xpos[bodies][:, 2] > pos[2] + top + grasp.ABOVE)
+    skip = (jnp.arange(bodies.shape[0]) == slot) | (all_pos[:, 2] > pos[2] + top + grasp.ABOVE)
     grasp_p, spread, opening = grasp.choose(kind, pos, spread, half_axis, across, others, skip, c.full_open,
                                             c.pad_offset, c.pad_radius)
     return pos, grasp_p, pos[2] + top, pos[2] - bottom, spread, opening

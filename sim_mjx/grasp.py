@@ -48,7 +48,7 @@ def footprints(kind: jax.Array, pos: jax.Array, rot: jax.Array, size: jax.Array,
     longest = jnp.sum(jnp.where((jnp.arange(3) == k[:, None])[..., None], axes, 0.0), axis=1)
     second = jnp.max(jnp.where(jnp.arange(3) == k[:, None], -1.0, lens), axis=-1)   # the next longest
     cap_axis = rot[:, :2, 2] * size[:, 1:2]                              # capsule: half length along local z
-    is_ = lambda k: kind == kinds.index(k)                              # noqa: E731
+    is_ = lambda name: kind == kinds.index(name)                        # noqa: E731
     half = jnp.where(is_("capsule")[:, None], cap_axis, jnp.where(is_("box")[:, None], longest, 0.0))
     radius = jnp.select([is_("capsule"), is_("box"), is_("hull")], [size[:, 0], second, cup_radius], size[:, 0])
     return pos[:, :2], half, radius

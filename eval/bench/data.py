@@ -115,10 +115,11 @@ def run(args: argparse.Namespace) -> int:
         # many samples as one slice per stream), so a visit is about one slice; as many segments as
         # any timed run needs (the loader stops when the plan ends, not the clock).
         seg = max(args.visit_ticks, args.visit_ticks * len(ticks) // 2)
-        visits = [v for k in range(max(1, 20 * sum(ticks) // seg))
+        planned = 20 * sum(ticks)                                       # samples: 20 epochs
+        visits = [v for k in range(max(1, planned // seg))
                   for v in plan_visits(ticks, seg, base, seed=0, segment=k)]
         header += (f"Visits: {seg}-sample segments of {args.visit_ticks}-sample slices over {len(ticks)} "
-                   f"streams ({len(visits) / (20 * sum(ticks) / args.visit_ticks):.2f} visits per slice), "
+                   f"streams ({len(visits) / (planned / args.visit_ticks):.2f} visits per slice), "
                    "no stream cache (every visit reads and parses its shard).\n")
     for kind, n in _setups(args.setups):
         for rp in [int(x) for x in args.read_processes.split(",")]:
