@@ -213,6 +213,7 @@ def _compiled(env, init, tick_fn, record: tuple, per_env: tuple, chunk: int):
             s, a, f, info = tick_fn(env, params, s, a, programs, extra)
             rec = {k: info[k] for k in record}
             rec["nan_reset"] = s.info["nan_reset"]
+            rec["contact_full"] = s.info["contact_full"]
             return (s, a), (f, rec)
         (s, a), out = jax.lax.scan(tick, (states, astates), None, length=chunk)
         return s, a, out
@@ -317,7 +318,8 @@ def evaluate(env, agent: Agent, comp: streams.Composer, cfg: EvalConfig, *, tick
              keep_runs: bool = False, first: int = 0) -> tuple[list[RolloutLog], dict]:
     """Every episode of the plan in batches of `batch` envs. Returns (logs [E], stats).
 
-    stats: {"episodes", "ticks", "seconds", "episodes_per_s", "nan_resets", "rollout_rows" (1),
+    stats: {"episodes", "ticks", "seconds", "episodes_per_s", "nan_resets", "contact_full_ticks"
+    (ticks whose contacts filled the MJX contact budget, sim.max_contact_points), "rollout_rows" (1),
     "records" (per-tick readouts [E, T, ...] when keep_runs), "programs" (host programs [E] when
     keep_runs)}. The one-row case of `evaluate_rows` (same batches, same program).
     """
@@ -336,7 +338,8 @@ def evaluate_rows(env, agents: Sequence[Agent], comp: streams.Composer, cfg: Eva
     by (family, index) alone, so row r's logs equal `evaluate(env, agents[r], ...)` at this batch.
 
     Returns (logs [R][E], stats [R]): per row {"episodes" (its E), "ticks", "seconds" and
-    "episodes_per_s" (of the whole shared rollout: R x E episodes), "nan_resets" (its own),
+    "episodes_per_s" (of the whole shared rollout: R x E episodes), "nan_resets" and
+    "contact_full_ticks" (its own),
     "rollout_rows" (R), "records" [E, T, ...] and "programs" [E] (its own, when keep_runs)}.
     """
     comp.check()
@@ -349,7 +352,7 @@ def evaluate_rows(env, agents: Sequence[Agent], comp: streams.Composer, cfg: Eva
     plan = [(r, f, i) for f, i in episode_plan(cfg, families, episodes, first) for r in range(R)]
     rxy = spec_lib.receptacle_xy(env.scene)
     logs: list[list[RolloutLog]] = [[] for _ in range(R)]
-    seconds, nan_resets, kept, kept_rows = 0.0, [0] * R, [], []
+    seconds, nan_resets, full_ticks, kept, kept_rows = 0.0, [0] * R, [0] * R, [], []
     name = a0.name if R == 1 else f"{a0.name} +{R - 1} rows"
     for b0 in range(0, len(plan), batch):
         part = plan[b0:b0 + batch]
@@ -364,9 +367,11 @@ def evaluate_rows(env, agents: Sequence[Agent], comp: streams.Composer, cfg: Eva
                         for k, v in run._asdict().items()))
         seconds += run.seconds
         nan = run.records["nan_reset"].reshape(len(part), -1).sum(1)
-        for r, lg, n in zip(rows, logs_from_run(run, a0, cfg, env.cfg.ctrl_dt, idx, rxy), nan):
+        full = run.records["contact_full"].reshape(len(part), -1).sum(1)
+        for r, lg, n, c in zip(rows, logs_from_run(run, a0, cfg, env.cfg.ctrl_dt, idx, rxy), nan, full):
             logs[r].append(lg)
             nan_resets[r] += int(n)
+            full_ticks[r] += int(c)
         if keep_runs:
             kept.append(run)
             kept_rows += rows
@@ -377,6 +382,7 @@ def evaluate_rows(env, agents: Sequence[Agent], comp: streams.Composer, cfg: Eva
     for r in range(R):
         st = {"episodes": len(logs[r]), "ticks": ticks, "seconds": seconds,
               "episodes_per_s": len(plan) / seconds if seconds > 0 else None, "nan_resets": nan_resets[r],
+              "contact_full_ticks": full_ticks[r],
               "rollout_rows": R}
         if keep_runs:
             sel = np.asarray(kept_rows) == r

@@ -214,7 +214,8 @@ def _evaluate_rows(st: _Setup, out: Path, families: Sequence[str], instructions:
         for r, logs, stats in zip(group, logs_r, stats_r):
             write_jsonl(out / "logs" / f"{slug(r)}.jsonl", logs)
             extra[r] = {"episodes": stats["episodes"], "episodes_per_s": stats["episodes_per_s"],
-                        "wall_s": wall, "nan_resets": stats["nan_resets"], "device": str(jax.devices()[0]),
+                        "wall_s": wall, "nan_resets": stats["nan_resets"],
+                        "contact_full_ticks": stats["contact_full_ticks"], "device": str(jax.devices()[0]),
                         "rollout_rows": len(group),
                         **({"rollout_group": " + ".join(group)} if len(group) > 1 else {})}
             atomic_write_json(out / "logs" / f"{slug(r)}.stats.json", extra[r])

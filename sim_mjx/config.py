@@ -28,6 +28,14 @@ class SimConfig:
     solver_iterations: int = ranged(4, lo=1, hi=100)
     ls_iterations: int = ranged(6, lo=1, hi=100)
     num_slots: int = ranged(4, lo=1, hi=16)
+    # MJX (impl jax) contact budget, written into the MJCF as the custom numerics MJX reads:
+    # keep the max_contact_points deepest contacts (the constraint rows the solver carries)
+    # and, per collision function, the max_geom_pairs pairs nearest by bounding sphere.
+    # 0 = no limit (every candidate pair, every contact slot: 625 slots at 8 slots).
+    # MuJoCo C (the CPU path, mujoco.rollout) ignores both. Chosen from measured oracle
+    # rollouts: docs/BENCHMARKS.md "World: contact budget".
+    max_contact_points: int = ranged(64, lo=0)
+    max_geom_pairs: int = ranged(16, lo=0)
     object_classes: tuple[str, ...] = ()
     camera: bool = False
     wrist_cameras: bool = False

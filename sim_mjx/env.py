@@ -8,7 +8,10 @@ Objects live in `scene.num_slots` free-body slots. `place_object` teleports a
 slot onto the table with a class, `remove_object` parks it again; the slot's
 class reaches physics through `scene.slot_model` every step. A NaN/Inf in the
 physics state resets that env's physics to home (all slots parked) and counts
-it in `metrics["nan_resets"]`; other envs in the batch are untouched.
+it in `metrics["nan_resets"]`; other envs in the batch are untouched. A tick whose
+contacts fill the MJX contact budget (`sim.max_contact_points` active contacts:
+some may have been dropped) sets `info["contact_full"]` and counts in
+`metrics["contact_full"]`.
 """
 from __future__ import annotations
 
@@ -34,9 +37,9 @@ class State:
     """Env state (field names follow brax.envs.base.State).
 
     pipeline_state: mjx.Data. obs: {"proprio" f32[14], "t" i32[] (+ "rgb" u8[H,W,3], "depth" f16[H,W]
-    with the camera)}. reward, done: f32[]. metrics: {"nan_resets" i32[]}. info: {"t" i32[],
-    "rng" key, "slot_class" i32[S], "slot_present" bool[S], "slot_uid" i32[S], "nan_reset" bool[]
-    (this tick), "obj_id" i32[H,W] with the camera}.
+    with the camera)}. reward, done: f32[]. metrics: {"nan_resets" i32[], "contact_full" i32[]}.
+    info: {"t" i32[], "rng" key, "slot_class" i32[S], "slot_present" bool[S], "slot_uid" i32[S],
+    "nan_reset" bool[] (this tick), "contact_full" bool[] (this tick), "obj_id" i32[H,W] with the camera}.
     """
     pipeline_state: Any
     obs: dict
@@ -117,6 +120,14 @@ class DualArmEnv:
             qvel = qvel.at[va:va + 6].set(jnp.where(present[s], qvel[va:va + 6], 0.0))
         return data.replace(qpos=qpos, qvel=qvel)
 
+    def _contact_full(self, data: mjx.Data) -> jax.Array:
+        """bool[]: every one of the `max_contact_points` contacts MJX kept is active (dist < 0),
+        so deeper-ranked ones may have been dropped this tick (never with no budget or impl warp)."""
+        k = self.cfg.max_contact_points
+        if self.cfg.impl != "jax" or k <= 0 or data._impl.contact.dist.shape[-1] < k:
+            return jnp.zeros((), bool)
+        return jnp.sum(data._impl.contact.dist < 0) >= k
+
     def proprio(self, data: mjx.Data) -> jax.Array:
         """f32[14] ALOHA-order joint positions, grippers normalised to 0 (closed) .. 1 (open)."""
         q = data.qpos
@@ -138,11 +149,13 @@ class DualArmEnv:
         S = self.scene.num_slots
         info = {"t": jnp.zeros((), jnp.int32), "rng": rng,
                 "slot_class": self._default_class, "slot_present": jnp.zeros((S,), bool),
-                "slot_uid": jnp.full((S,), -1, jnp.int32), "nan_reset": jnp.zeros((), bool)}
+                "slot_uid": jnp.full((S,), -1, jnp.int32), "nan_reset": jnp.zeros((), bool),
+                "contact_full": jnp.zeros((), bool)}
         data = self._home
         obs, info = self._observe(data, info)
         return State(pipeline_state=data, obs=obs, reward=jnp.zeros(()), done=jnp.zeros(()),
-                     metrics={"nan_resets": jnp.zeros((), jnp.int32)}, info=info)
+                     metrics={"nan_resets": jnp.zeros((), jnp.int32), "contact_full": jnp.zeros((), jnp.int32)},
+                     info=info)
 
     @precision.physics
     def step(self, state: State, action: jax.Array) -> State:
@@ -153,14 +166,16 @@ class DualArmEnv:
         data = state.pipeline_state.replace(ctrl=ctrl)
         data = jax.lax.fori_loop(0, self.scene.substeps, lambda _, d: mjx.step(model, d), data)
         data = self._pin_parked(data, info["slot_present"])
+        full = self._contact_full(data)
         finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
         bad = ~finite
         data = _tree_where(bad, self._home, data)
-        info = {**info, "t": info["t"] + 1, "nan_reset": bad,
+        info = {**info, "t": info["t"] + 1, "nan_reset": bad, "contact_full": full,
                 "slot_present": info["slot_present"] & finite,
                 "slot_uid": jnp.where(bad, -1, info["slot_uid"])}
         obs, info = self._observe(data, info)
-        metrics = {**state.metrics, "nan_resets": state.metrics["nan_resets"] + bad.astype(jnp.int32)}
+        metrics = {**state.metrics, "nan_resets": state.metrics["nan_resets"] + bad.astype(jnp.int32),
+                   "contact_full": state.metrics["contact_full"] + full.astype(jnp.int32)}
         return state.replace(pipeline_state=data, obs=obs, info=info, metrics=metrics,
                              reward=jnp.zeros(()), done=jnp.zeros(()))
 

@@ -226,8 +226,16 @@ def generate_mjcf(cfg: SimConfig) -> str:
 {_actuator_xml("left")}
 {_actuator_xml("right")}
 </actuator>
+{_contact_budget_xml(cfg)}
 </mujoco>
 """
+
+
+def _contact_budget_xml(cfg: SimConfig) -> str:
+    """MJX's custom numerics for `sim.max_contact_points` / `sim.max_geom_pairs` (0: left out = no limit)."""
+    nums = [f'  <numeric name="{name}" data="{n}"/>' for name, n in
+            (("max_contact_points", cfg.max_contact_points), ("max_geom_pairs", cfg.max_geom_pairs)) if n > 0]
+    return "<custom>\n" + "\n".join(nums) + "\n</custom>" if nums else ""
 
 
 def _load_override(path: str) -> str:

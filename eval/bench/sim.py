@@ -8,7 +8,9 @@ scripted expert + arm-arm contact queries over the expert's plan), `mujoco_c`
 driven by the jitted JAX expert, beside `mujoco.rollout` alone replaying the
 same controls on the same cores (the two interleaved, median of `--repeats`;
 `ratio` = median over repeats of C path ticks/s / rollout-alone ticks/s).
-A tick is one 50 Hz control step (`substeps` physics steps).
+A tick is one 50 Hz control step (`substeps` physics steps). `--contact-budget`
+times the MJX columns under several contact budgets in one run (points/pairs:
+`sim.max_contact_points` / `sim.max_geom_pairs`, 0/0 = every contact slot).
 """
 from __future__ import annotations
 
@@ -28,6 +30,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--impl", default="jax", help="comma list of MJX impls: jax, warp")
     p.add_argument("--columns", default=",".join(COLUMNS), help=f"comma list of {', '.join(COLUMNS)}")
     p.add_argument("--num-slots", type=int, default=4, help="object slots in the scene (sim.num_slots)")
+    p.add_argument("--contact-budget", default="", help="comma list of MJX contact budgets POINTS/PAIRS "
+                   "(sim.max_contact_points / sim.max_geom_pairs; 0/0 = none), e.g. 64/16,0/0 "
+                   "(default: the SimConfig defaults)")
     p.add_argument("--cpu-kinematics", default="host", help="comma list of frame sources for c_expert: "
                    "host (mj_kinematics per world), jax (mjx.kinematics in the jitted expert)")
     p.add_argument("--out", default="runs/bench", help="directory for sim.md / sim.jsonl")
@@ -41,6 +46,21 @@ def _csv(text: str, options=None, field="") -> list[str]:
             raise ConfigError(f"{field}: expected a comma list of {', '.join(options)}, got {t!r}"
                               + did_you_mean(t, options))
     return items
+
+
+def _budgets(text: str) -> list[tuple[int, int]]:
+    """[(max_contact_points, max_geom_pairs)] from "64/16,0/0" (empty: the SimConfig defaults)."""
+    from arms_jax.plumbing.errors import ConfigError
+    from sim_mjx.config import SimConfig
+    out = []
+    for item in _csv(text):
+        parts = item.split("/")
+        if len(parts) != 2 or not all(p.isdigit() for p in parts):
+            raise ConfigError(f"--contact-budget: expected a comma list of POINTS/PAIRS (ints >= 0, e.g. 64/16), "
+                              f"got {item!r}")
+        out.append((int(parts[0]), int(parts[1])))
+    d = SimConfig()
+    return out or [(d.max_contact_points, d.max_geom_pairs)]
 
 
 def _tick_fn(env, column: str, scene, ticks: int):
@@ -85,14 +105,15 @@ def _init(env, scene, batch: int):
     return jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(0), batch))
 
 
-def _time_jax(impl: str, column: str, batch: int, args) -> dict:
+def _time_jax(impl: str, column: str, batch: int, args, budget: tuple[int, int]) -> dict:
     import jax
 
     from eval.bench.common import time_call
     from sim_mjx.config import SimConfig
     from sim_mjx.env import DualArmEnv
 
-    cfg = SimConfig(num_envs=batch, impl=impl, num_slots=args.num_slots, camera=column != "physics")
+    cfg = SimConfig(num_envs=batch, impl=impl, num_slots=args.num_slots, camera=column != "physics",
+                    max_contact_points=budget[0], max_geom_pairs=budget[1])
     env = DualArmEnv(cfg)
     fn = _tick_fn(env, column, env.scene, args.ticks)
     box = list(_init(env, env.scene, batch))
@@ -103,7 +124,8 @@ def _time_jax(impl: str, column: str, batch: int, args) -> dict:
     def call():
         box[:] = jax.block_until_ready(fn(*box))
     secs = min(time_call(call, warmup=0, repeats=args.repeats))
-    return {"impl": impl, "column": column, "batch": batch, "ticks_per_s": batch * args.ticks / secs,
+    return {"impl": impl, "column": column, "batch": batch, "budget": "%d/%d" % budget,
+            "ticks_per_s": batch * args.ticks / secs,
             "ms_per_tick": 1e3 * secs / args.ticks, "compile_s": compile_s}
 
 
@@ -198,15 +220,18 @@ def run(args: argparse.Namespace) -> int:
     batches = [int(b) for b in _csv(args.batch)] or ([1, 64, 512, 4096, 8192] if gpu else [1, 16, 64, 256])
     if not gpu:
         batches = [b for b in batches if b <= 256] or [256]  # shared CPU: cap the batch
+    budgets = _budgets(args.contact_budget)
     rows = []
     for b in batches:
         for impl in impls:
             for col in [c for c in columns if c not in ("mujoco_c", "c_expert")]:
-                try:
-                    rows.append(_time_jax(impl, col, b, args))
-                except Exception as e:  # an impl missing here (e.g. warp without a GPU) is a row, not a crash
-                    rows.append({"impl": impl, "column": col, "batch": b, "error": f"{type(e).__name__}: {e}"[:120]})
-                print(rows[-1], flush=True)
+                for bud in budgets:
+                    try:
+                        rows.append(_time_jax(impl, col, b, args, bud))
+                    except Exception as e:  # an impl missing here (e.g. warp without a GPU) is a row, not a crash
+                        rows.append({"impl": impl, "column": col, "batch": b, "budget": "%d/%d" % bud,
+                                     "error": f"{type(e).__name__}: {e}"[:120]})
+                    print(rows[-1], flush=True)
         if "mujoco_c" in columns:
             for n in sorted({os.cpu_count() or 1, 1}, reverse=True):
                 rows.append(_time_mujoco_c(b, n, args))
@@ -215,7 +240,7 @@ def run(args: argparse.Namespace) -> int:
             for kin in _csv(args.cpu_kinematics, ("host", "jax"), "--cpu-kinematics"):
                 rows += _time_c_expert(b, kin, args)
                 print(rows[-2], rows[-1], sep="\n", flush=True)
-    cols = ("impl", "column", "batch", "ticks_per_s", "ms_per_tick", "compile_s", "ratio", "error")
+    cols = ("impl", "column", "batch", "budget", "ticks_per_s", "ms_per_tick", "compile_s", "ratio", "error")
     rows = [{c: r.get(c, "") for c in cols} for r in rows]
     write_results(args.out, "sim", rows, header=f"ticks per call {args.ticks}, num_slots {args.num_slots}, "
                   "camera 64x64 (SimConfig defaults)\n")
