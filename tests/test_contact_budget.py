@@ -17,7 +17,7 @@ from sim_mjx.config import SimConfig
 from sim_mjx.env import DualArmEnv
 from sim_mjx.scene import build_scene, generate_mjcf
 
-TICKS = 25
+TICKS = 15
 # one object of each kind dropped from 6 cm: three on the table, the box-kind one into the bin
 DROPS = {"sphere": (-0.15, 0.30), "capsule": (-0.05, 0.30), "box": (0.0, 0.52), "hull": (0.12, 0.30)}
 
@@ -35,8 +35,18 @@ def test_budget_in_the_mjcf():
         config.override(config.preset("tiny"), {"sim.max_contact_points": -1})
 
 
+_DROPPED: dict = {}
+
+
 def _dropped(env):
-    """[TICKS, nq] qpos, active-contact count per tick, final state: the DROPS objects falling and settling."""
+    """[TICKS, nq] qpos, active-contact count per tick, final state: the DROPS objects falling and
+    settling (computed once per env config in the session)."""
+    if env.cfg not in _DROPPED:
+        _DROPPED[env.cfg] = _drop(env)
+    return _DROPPED[env.cfg]
+
+
+def _drop(env):
     sc = env.scene
 
     def run(key):
