@@ -19,6 +19,7 @@ import time
 
 HELP = "contacts used by oracle episodes without a budget: active contacts, rank of touching pairs"
 
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=int, default=2, help="episodes per family (B = 4 x this, one batch)")
     p.add_argument("--first", type=int, default=0, help="first episode index per family")
@@ -26,6 +27,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "fewer: the episodes' first ticks)")
     p.add_argument("--num-slots", type=int, default=8, help="object slots (the eval world's 8)")
     p.add_argument("--out", default="runs/bench")
+
 
 def _groups(m):
     """(per-contact group index, per-contact pair index within its group, [pairs [P_g, 2]], names, exempt)."""
@@ -46,8 +48,8 @@ def _groups(m):
         exempt.append(bool(set(key.types) & cd._GEOM_NO_BROADPHASE))   # planes: never culled
     return np.array(c_group), np.array(c_pair), np.array(c_geom), pairs, names, np.array(exempt)
 
-def run(args: argparse.Namespace) -> int:
 
+def run(args: argparse.Namespace) -> int:
     import jax
     import jax.numpy as jnp
     import numpy as np

@@ -124,8 +124,7 @@ def _time_jax(impl: str, column: str, batch: int, args, budget: tuple[int, int])
     def call():
         box[:] = jax.block_until_ready(fn(*box))
     secs = min(time_call(call, warmup=0, repeats=args.repeats))
-    return {"impl": impl, "column": column, "batch": batch, "budget": "%d/%d" % budget,
-            "ticks_per_s": batch * args.ticks / secs,
+    return {"impl": impl, "column": column, "batch": batch, "ticks_per_s": batch * args.ticks / secs,
             "ms_per_tick": 1e3 * secs / args.ticks, "compile_s": compile_s}
 
 
@@ -226,11 +225,11 @@ def run(args: argparse.Namespace) -> int:
         for impl in impls:
             for col in [c for c in columns if c not in ("mujoco_c", "c_expert")]:
                 for bud in budgets:
+                    row = {"impl": impl, "column": col, "batch": b, "budget": "%d/%d" % bud}
                     try:
-                        rows.append(_time_jax(impl, col, b, args, bud))
+                        rows.append({**row, **_time_jax(impl, col, b, args, bud)})
                     except Exception as e:  # an impl missing here (e.g. warp without a GPU) is a row, not a crash
-                        rows.append({"impl": impl, "column": col, "batch": b, "budget": "%d/%d" % bud,
-                                     "error": f"{type(e).__name__}: {e}"[:120]})
+                        rows.append({**row, "error": f"{type(e).__name__}: {e}"[:120]})
                     print(rows[-1], flush=True)
         if "mujoco_c" in columns:
             for n in sorted({os.cpu_count() or 1, 1}, reverse=True):
