@@ -101,6 +101,47 @@ def test_decision_fraction_draws_begin_ticks_that_often(fake):
                                   np.stack(live.draw(jax.random.key(0), sparse.filled, TICKS, 500)))
 
 
+def _draw_before_first(key, filled, ticks, n, decision=None, fraction=0.0):
+    """`live.draw` as it was before its `first` argument (streams 0 .. filled-1): the reference."""
+    ke, kt = jax.random.split(key)
+    es, ts = jax.random.randint(ke, (n,), 0, jnp.maximum(filled, 1)), jax.random.randint(kt, (n,), 0, ticks)
+    if decision is None or fraction <= 0:
+        return es, ts
+    kc, kd = jax.random.split(jax.random.fold_in(key, 1))
+    ok = decision & (jnp.arange(decision.shape[0]) < filled)[:, None]
+    flat = jax.random.choice(kd, ok.size, (n,), p=ok.reshape(-1) / jnp.maximum(ok.sum(), 1))
+    take = jax.random.bernoulli(kc, fraction, (n,)) & ok.any()
+    return jnp.where(take, flat // ticks, es), jnp.where(take, flat % ticks, ts)
+
+
+def test_draw_from_first_keeps_to_streams_first_to_filled():
+    rng = np.random.default_rng(0)
+    dec_np = rng.random((NSTREAMS, TICKS)) < 0.05
+    dec_np[0] = True                                   # stream 0 is all decision ticks: a leak would show
+    dec_np[:, 0] = True                                # every stream has some
+    dec = jnp.asarray(dec_np)
+    for first, filled in ((1, 4), (1, 3), (3, 4)):
+        want = set(range(first, filled))
+        for decision, fraction in ((None, 0.0), (dec, 0.5)):
+            es, ts = live.draw(jax.random.key(first * 10 + filled), jnp.int32(filled), TICKS, 4000, decision,
+                               fraction, first=first)
+            es, ts = np.asarray(es), np.asarray(ts)
+            assert set(np.unique(es).tolist()) == want, (first, filled, fraction)    # never outside, all inside
+            assert ts.min() >= 0 and ts.max() == TICKS - 1
+            if decision is not None:
+                hit = dec_np[es, ts]
+                # 0.5 drawn at decision ticks (of the range only) + the uniform share that lands on one
+                uniform = dec_np[first:filled].mean()
+                assert abs(hit.mean() - (0.5 + 0.5 * uniform)) < 0.04, (first, filled, hit.mean())
+                assert set(np.unique(es[hit]).tolist()) == want
+    # first = 0 is the draw it replaced, bit for bit
+    for decision, fraction in ((None, 0.0), (dec, 0.3), (jnp.zeros_like(dec), 0.5)):
+        for filled in (0, 2, NSTREAMS):
+            got = live.draw(jax.random.key(7), jnp.int32(filled), TICKS, 500, decision, fraction)
+            ref = _draw_before_first(jax.random.key(7), jnp.int32(filled), TICKS, 500, decision, fraction)
+            np.testing.assert_array_equal(np.stack(got), np.stack(ref))
+
+
 def test_decision_repeats_keep_every_tick_and_reach_the_fraction():
     from train.data import decision_repeats
     is_dec = np.zeros(1000, bool)
@@ -185,6 +226,94 @@ def test_cli_refuses_conflicting_sources(tmp_path):
                       "--no-progress"]) == 1
     with pytest.raises(Exception, match="dagger_rounds"):
         config.override(config.preset("tiny"), {"train.dagger_rounds": "3", "train.steps": "2"})
+
+
+def _fake_live(fake, monkeypatch, streams_: int, fraction: float, **over):
+    """A LiveSource on the fake streams (no physics): generate(ids) is the fixture's pool of 4 streams
+    renumbered `ids`; returns (source, the list of generate calls)."""
+    _, pool, _ = fake
+    cfg = tiny_cfg(**{**LIVE, "data.live_streams": str(streams_), "data.live_val_fraction": str(fraction), **over})
+    src = live.LiveSource(cfg, batch_size=32)        # builds the env (no compile: the rollout is never run)
+    calls = []
+
+    def generate(ids):
+        calls.append(list(ids))
+        assert len(ids) == NSTREAMS
+        return pool._replace(index=jnp.asarray(ids, jnp.int32))
+    monkeypatch.setattr(src, "generate", generate)
+    return src, calls
+
+
+def test_live_validation_holds_out_the_last_streams_of_each_pool(fake, monkeypatch):
+    _, pool, _ = fake
+    src, calls = _fake_live(fake, monkeypatch, NSTREAMS, 0.25)          # V = 1: stream p*4 + 3 of pool p
+    assert src.val_streams == 1 and calls == []
+    stats = src.stats()
+    assert calls == [[0, 1, 2, 3]]
+    train_rows = np.asarray(pool.action[:3]).reshape(-1, 14)             # normalisation: training streams only
+    np.testing.assert_allclose(stats["action"].mean, train_rows.mean(0), rtol=1e-5, atol=1e-6)
+    assert not np.allclose(stats["action"].mean, np.asarray(pool.action).reshape(-1, 14).mean(0), atol=1e-4)
+    seen = set()
+    for k in range(2):                                                   # live_reuse 2: pool 0
+        s = np.asarray(src.batch_at(k)["stream"])
+        assert 3 not in s
+        seen |= set(s.tolist())
+    assert seen == {0, 1, 2} and calls == [[0, 1, 2, 3]]
+    val = src.val_batches(32, 3)
+    assert calls == [[0, 1, 2, 3]]                                       # no generation for validation
+    assert len(val) == 3 and all(set(np.asarray(b["stream"]).tolist()) == {3} for b in val)
+    assert len({tuple(np.asarray(b["tick"]).tolist()) for b in val}) == 3   # three different batches
+    again = src.val_batches(32, 3)
+    for a, b in zip(jax.tree.leaves(val), jax.tree.leaves(again)):
+        np.testing.assert_array_equal(a, b)
+    # pool 1 (streams 4..7): training never sees 7, validation moves to it without generating anything
+    for k in (2, 3):
+        s = np.asarray(src.batch_at(k)["stream"])
+        assert set(s.tolist()) <= {4, 5, 6}
+    assert calls == [[0, 1, 2, 3], [4, 5, 6, 7]]
+    val1 = src.val_batches(32, 2)
+    assert calls == [[0, 1, 2, 3], [4, 5, 6, 7]]
+    assert all(set(np.asarray(b["stream"]).tolist()) == {7} for b in val1)
+    # a resumed run (fresh source, straight to micro-batch 3) validates as the straight one
+    resumed, calls2 = _fake_live(fake, monkeypatch, NSTREAMS, 0.25)
+    resumed.batch_at(3)
+    for a, b in zip(jax.tree.leaves(val1), jax.tree.leaves(resumed.val_batches(32, 2))):
+        np.testing.assert_array_equal(a, b)
+    assert calls2 == [[4, 5, 6, 7]]
+    # the fraction is part of the data's identity only when set
+    import dataclasses
+    import hashlib
+    import json
+    base = tiny_cfg(**{**LIVE, "data.live_streams": str(NSTREAMS)})     # the same config, fraction 0
+    assert live.fingerprint(base) != resumed.fingerprint
+    old = {"kind": "live", "sim": dataclasses.asdict(base.sim), "stream": dataclasses.asdict(base.stream),
+           "data": {k: getattr(base.data, k) for k in ("horizon", "frames", "frame_stride", "max_instructions",
+                                                       "instr_len", "history", "live_streams")},
+           "seed": base.train.seed, "oracle": repr(oracle.OracleConfig())}
+    assert live.fingerprint(base) == "live-" + hashlib.sha256(
+        json.dumps(old, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def test_live_validation_fraction_sizes_and_the_separate_pool(fake, monkeypatch):
+    from arms_jax.plumbing.errors import ConfigError
+    with pytest.raises(ConfigError, match=r"data\.live_val_fraction.*data\.live_streams >= 2"):
+        live.LiveSource(tiny_cfg(**{**LIVE, "data.live_streams": "1", "data.live_val_fraction": "0.25"}),
+                        batch_size=4)
+    for E, f, V in ((8, 0.125, 1), (8, 0.5, 4), (64, 0.001, 1), (2, 0.99, 1), (256, 0.125, 32)):
+        cfg = tiny_cfg(**{**LIVE, "data.live_streams": str(E), "data.live_val_fraction": str(f)})
+        assert live.LiveSource(cfg, batch_size=4).val_streams == V, (E, f)
+    # fraction 0: a separate validation pool (streams VAL_OFFSET + i), generated once; training keeps all 4
+    src, calls = _fake_live(fake, monkeypatch, NSTREAMS, 0.0)
+    assert src.val_streams == 0
+    seen = set(np.asarray(src.batch_at(0)["stream"]).tolist()) | set(np.asarray(src.batch_at(1)["stream"]).tolist())
+    assert seen == {0, 1, 2, 3}
+    val = src.val_batches(32, 2)
+    off = live.VAL_OFFSET
+    assert calls == [[0, 1, 2, 3], [off, off + 1, off + 2, off + 3]]
+    assert all(set(np.asarray(b["stream"]).tolist()) <= {off, off + 1, off + 2, off + 3} for b in val)
+    src.val_batches(32, 2)
+    src.batch_at(1)                                                      # the training pool stayed resident
+    assert len(calls) == 2
 
 
 # ---------------------------------------------------------------- real oracle / policy rollouts

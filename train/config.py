@@ -39,6 +39,11 @@ class DataConfig:
     # on the device, and how many micro-batches are cut from one pool before the next is generated.
     live_streams: int = ranged(8, lo=1)
     live_reuse: int = ranged(50, lo=1)
+    # Validation of the live source. 0 = a separate validation pool of live_streams streams (numbers
+    # VAL_OFFSET + i; costs one more pool's generation); f > 0 = the last V = clamp(round(f * E), 1, E - 1)
+    # streams of every pool are never drawn for training and validation cuts its batches from them, from
+    # the pool resident at that step (no extra generation; the validation set then changes with the pool).
+    live_val_fraction: float = ranged(0.0, lo=0.0, hi=1.0, hi_open=True)
     # Expected fraction of training windows cut at decision ticks (an arm's `arm_mode` label is
     # "begin"), the rest uniform over ticks. The policy decides only at its wake-up ticks, where
     # "begin" is the answer, yet a begin labels one tick per task (about 1 % of arm-ticks), so
@@ -155,9 +160,10 @@ PRESETS: dict[str, TrainConfig] = {
 DATA_PRESETS: dict[str, DataConfig] = {
     "tiny": DataConfig(streams=8, horizon=10, shuffle_buffer=256, resident_streams=4, workers=1),
     # GPU-sized runs read shards in 4 processes: one thread parses ~600 samples/s of 128-sample
-    # visits, half what `small` trains at on one H100 (docs/BENCHMARKS.md "Data loader")
-    "small": DataConfig(streams=200, decision_fraction=0.25, read_processes=4),
-    "compact": DataConfig(streams=200, decision_fraction=0.25, read_processes=4),
-    "base": DataConfig(streams=1000, decision_fraction=0.25, read_processes=4),
-    "pi05": DataConfig(streams=1000, decision_fraction=0.25, read_processes=4),
+    # visits, half what `small` trains at on one H100 (docs/BENCHMARKS.md "Data loader"); live runs
+    # validate on held-out streams of each pool (a separate validation pool cost as much as a training pool)
+    "small": DataConfig(streams=200, decision_fraction=0.25, read_processes=4, live_val_fraction=0.125),
+    "compact": DataConfig(streams=200, decision_fraction=0.25, read_processes=4, live_val_fraction=0.125),
+    "base": DataConfig(streams=1000, decision_fraction=0.25, read_processes=4, live_val_fraction=0.125),
+    "pi05": DataConfig(streams=1000, decision_fraction=0.25, read_processes=4, live_val_fraction=0.125),
 }

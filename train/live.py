@@ -27,14 +27,24 @@ construction: frames are the raw renders (the dataset stores JPEG), and
 rather than those a dataset happens to contain; `train.batch.make_tables`
 maps either to the policy's ids, so the model sees the same inputs.
 Normalisation is the Loader path's: the run computes quantile statistics once
-(here over every tick of pool 0) and the train step normalises actions.
+(here over every tick of pool 0's training streams) and the train step normalises actions.
 
 Order: micro-batch k cuts from pool k // data.live_reuse, at (stream, tick)
 pairs drawn with fold_in(key(train.seed), k) (uniformly, or `data.decision_fraction` of them
 at decision ticks, as the Loader does); pool p holds streams
 p*E .. p*E+E-1. So resuming at micro-batch k regenerates one pool and gives
-the same batches bit for bit. Validation streams come from a disjoint range
-of stream numbers (VAL_OFFSET + i).
+the same batches bit for bit.
+
+Validation (`data.live_val_fraction` f). f > 0: the last V = clamp(round(f*E),
+1, E-1) streams of every pool are held out (training draws only from the
+first E - V) and validation cuts its fixed-key batches from those V streams of
+the pool the latest training micro-batch came from: no generation for it (a
+separate validation pool costs as much as a training pool: 74 s of a 479 s
+`compact` segment at E = 256, docs/BENCHMARKS.md). The price: the validation
+set moves with the pool (deterministically: a resumed run validates as a
+straight one).
+f = 0: a separate pool of E streams numbered VAL_OFFSET + i, disjoint from
+training, generated once per run.
 """
 from __future__ import annotations
 
@@ -197,30 +207,32 @@ def cut_batch(pool: StreamPool, es: jax.Array, ts: jax.Array, cfg: DataConfig, v
 
 
 def draw(key: jax.Array, filled: jax.Array, ticks: int, n: int, decision: Optional[jax.Array] = None,
-         fraction: float = 0.0) -> tuple[jax.Array, jax.Array]:
-    """n (stream, tick) pairs uniform over the filled streams' ticks (every stream has `ticks`).
+         fraction: float = 0.0, first: int = 0) -> tuple[jax.Array, jax.Array]:
+    """n (stream, tick) pairs uniform over the ticks of streams first .. filled-1 (every stream has `ticks`).
 
     decision bool [E, T] (`train.data.decision_ticks` of the pool's arm_mode) with fraction f > 0:
-    each pair is, with probability f, drawn uniformly among the filled streams' decision ticks
-    instead (`data.decision_fraction`; uniform when the pool has none).
+    each pair is, with probability f, drawn uniformly among those streams' decision ticks
+    instead (`data.decision_fraction`; uniform when they have none). first > 0 selects a pool's
+    held-out validation streams (`data.live_val_fraction`); first = 0 draws as before, bit for bit.
     """
     ke, kt = jax.random.split(key)
-    es, ts = (jax.random.randint(ke, (n,), 0, jnp.maximum(filled, 1)),
+    es, ts = (jax.random.randint(ke, (n,), first, jnp.maximum(filled, first + 1)),
               jax.random.randint(kt, (n,), 0, ticks))
     if decision is None or fraction <= 0:
         return es, ts
     kc, kd = jax.random.split(jax.random.fold_in(key, 1))
-    ok = decision & (jnp.arange(decision.shape[0]) < filled)[:, None]
+    e = jnp.arange(decision.shape[0])
+    ok = decision & ((e >= first) & (e < filled))[:, None]
     flat = jax.random.choice(kd, ok.size, (n,), p=ok.reshape(-1) / jnp.maximum(ok.sum(), 1))
     take = jax.random.bernoulli(kc, fraction, (n,)) & ok.any()
     return jnp.where(take, flat // ticks, es), jnp.where(take, flat % ticks, ts)
 
 
-def sample(pool: StreamPool, key: jax.Array, n: int, cfg: DataConfig, vocab=VOCAB) -> dict:
-    """A batch of n windows drawn by `draw` from the pool (traceable): uniform, or with
-    `cfg.decision_fraction` of them at decision ticks."""
+def sample(pool: StreamPool, key: jax.Array, n: int, cfg: DataConfig, vocab=VOCAB, first: int = 0) -> dict:
+    """A batch of n windows drawn by `draw` from the pool's streams first .. filled-1 (traceable):
+    uniform, or with `cfg.decision_fraction` of them at decision ticks."""
     decision = decision_ticks(pool.labels["arm_mode"]) if cfg.decision_fraction > 0 else None
-    es, ts = draw(key, pool.filled, pool.proprio.shape[1], n, decision, cfg.decision_fraction)
+    es, ts = draw(key, pool.filled, pool.proprio.shape[1], n, decision, cfg.decision_fraction, first)
     return cut_batch(pool, es, ts, cfg, vocab)
 
 
@@ -228,9 +240,11 @@ def sample(pool: StreamPool, key: jax.Array, n: int, cfg: DataConfig, vocab=VOCA
 
 def fingerprint(cfg, kind: str = "live") -> str:
     """Identity of a generated data stream: the world, stream, data and oracle settings and the seed."""
+    fields = ("horizon", "frames", "frame_stride", "max_instructions", "instr_len", "history", "live_streams")
+    if cfg.data.live_val_fraction:   # listed only when set: fingerprints of runs without it stay as they were
+        fields += ("live_val_fraction",)
     d = {"kind": kind, "sim": dataclasses.asdict(cfg.sim), "stream": dataclasses.asdict(cfg.stream),
-         "data": {k: getattr(cfg.data, k) for k in ("horizon", "frames", "frame_stride", "max_instructions",
-                                                    "instr_len", "history", "live_streams")},
+         "data": {k: getattr(cfg.data, k) for k in fields},
          "seed": cfg.train.seed, "oracle": repr(oracle.OracleConfig())}
     return f"{kind}-" + hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
@@ -249,6 +263,12 @@ class LiveSource:
             raise ConfigError(f"train.batch_size: expected an int >= 1, got {batch_size}")
         self.cfg, self.batch_size, self.progress = cfg, int(batch_size), progress
         self.dcfg: DataConfig = cfg.data
+        E, f = self.dcfg.live_streams, self.dcfg.live_val_fraction
+        if f > 0 and E < 2:
+            raise ConfigError(f"data.live_val_fraction: holding validation streams out of each pool ({f}) needs "
+                              f"data.live_streams >= 2 (one to train on, one to validate), got {E}")
+        # V held-out streams per pool (the last ones); 0: a separate validation pool
+        self.val_streams = min(max(int(round(f * E)), 1), E - 1) if f > 0 else 0
         self.seed = int(cfg.train.seed)
         self.builder = build.Builder(cfg, batch=self.dcfg.live_streams)
         self.env, self.comp = self.builder.env, self.builder.comp
@@ -256,9 +276,13 @@ class LiveSource:
         self.vocab = VOCAB
         self.fingerprint = fingerprint(cfg)
         self.instructions_path = cfg.stream.instructions
-        self._pool: tuple[Optional[int], Optional[StreamPool]] = (None, None)
-        dc = self.dcfg
+        self._pool: tuple[Optional[tuple[int, int]], Optional[StreamPool]] = (None, None)
+        self._last = 0          # the pool of the latest training micro-batch (validation cuts from it)
+        dc, V = self.dcfg, self.val_streams
         self._sample = jax.jit(lambda pool, key: sample(pool, key, self.batch_size, dc))
+        # the held-out streams E-V .. E-1 of a training pool (whose `filled` hides them from training)
+        self._val_sample = jax.jit(lambda pool, key: sample(
+            pool._replace(filled=jnp.asarray(E, jnp.int32)), key, self.batch_size, dc, first=E - V))
         self._key = jax.random.key(self.seed)
 
     # -- pools
@@ -275,11 +299,15 @@ class LiveSource:
         return pool_from_records(recs, progs, ids_l, mask_l, np.asarray(ids, np.int32))
 
     def pool(self, p: int, offset: int = 0) -> StreamPool:
-        """Pool p (streams offset + p*E .. offset + p*E + E-1); the last one is kept."""
+        """Pool p (streams offset + p*E .. offset + p*E + E-1); the last one is kept. A training pool
+        (offset 0) has filled = E - val_streams: its held-out validation streams are never drawn."""
         tag = (p, offset)
         if self._pool[0] != tag:
             E = self.dcfg.live_streams
-            self._pool = (tag, self.generate([offset + p * E + i for i in range(E)]))
+            pool = self.generate([offset + p * E + i for i in range(E)])
+            if offset == 0 and self.val_streams:
+                pool = pool._replace(filled=jnp.asarray(E - self.val_streams, jnp.int32))
+            self._pool = (tag, pool)
         return self._pool[1]
 
     # -- what the run loop reads
@@ -310,25 +338,39 @@ class LiveSource:
         return sample(pool, jax.random.key(0), self.batch_size, self.dcfg)
 
     def stats(self, capacity: int = 100_000) -> dict[str, normalize.NormStats]:
-        """Quantile statistics of every tick's action and proprio of pool 0 (one transfer to the host)."""
+        """Quantile statistics of every tick's action and proprio of pool 0's training streams (the
+        held-out ones excluded; one transfer to the host)."""
         pool = self.pool(0)
-        rows = {"action": np.asarray(pool.action).reshape(-1, mcap_io.NUM_JOINTS),
-                "proprio": np.asarray(pool.proprio).reshape(-1, mcap_io.NUM_JOINTS)}
+        n = int(pool.filled)
+        rows = {"action": np.asarray(pool.action[:n]).reshape(-1, mcap_io.NUM_JOINTS),
+                "proprio": np.asarray(pool.proprio[:n]).reshape(-1, mcap_io.NUM_JOINTS)}
         return normalize.compute_stats([rows], ("action", "proprio"), capacity=capacity)
 
     def batch_at(self, k: int, offset: int = 0) -> dict:
         """Micro-batch k (device arrays)."""
-        pool = self.pool(k // self.dcfg.live_reuse, offset)
+        p = k // self.dcfg.live_reuse
+        pool = self.pool(p, offset)
+        if offset == 0:
+            self._last = p
         return self._sample(pool, jax.random.fold_in(jax.random.fold_in(self._key, offset), k))
 
     def batches(self, start: int) -> "_Batches":
         return _Batches(self, start)
 
     def val_batches(self, micro_batch: int, limit: int):
-        """Up to `limit` fixed batches cut from the validation pool (streams VAL_OFFSET + i)."""
+        """`limit` validation batches.
+
+        val_streams V > 0: cut with fixed keys from the V held-out streams of the pool of the latest
+        training micro-batch (pool 0 before any): no generation; recut at every call (a cheap jitted
+        gather, and the pool moves on), deterministic since that pool is a function of the step.
+        V = 0: batches of a separate validation pool (streams VAL_OFFSET + i), generated once per run.
+        """
         if micro_batch != self.batch_size:
             raise ConfigError(f"train.batch_size: the live source was made for micro-batches of {self.batch_size}, "
                               f"got {micro_batch}")
+        if self.val_streams:
+            pool, key = self.pool(self._last), jax.random.fold_in(self._key, VAL_OFFSET)
+            return [self._val_sample(pool, jax.random.fold_in(key, i)) for i in range(limit)]
         if getattr(self, "_val", None) is None or len(self._val) < limit:
             keep = self._pool
             self._val = [self.batch_at(i, VAL_OFFSET) for i in range(limit)]   # generated once per run
