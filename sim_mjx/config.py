@@ -36,6 +36,10 @@ class SimConfig:
     # rollouts: docs/BENCHMARKS.md "World: contact budget".
     max_contact_points: int = ranged(64, lo=0)
     max_geom_pairs: int = ranged(16, lo=0)
+    # The MJX model's mass-matrix / constraint-Jacobian layout (MuJoCo C keeps the MJCF's). MJX's
+    # "auto" is sparse from nv >= 60, which the 8-slot world (nv 64) crosses; dense measured no
+    # faster on an H100 (docs/BENCHMARKS.md "World: MJX Jacobian and the expert's share").
+    mjx_jacobian: str = one_of("auto", ("auto", "dense", "sparse"))
     object_classes: tuple[str, ...] = ()
     camera: bool = False
     wrist_cameras: bool = False

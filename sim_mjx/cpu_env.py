@@ -291,7 +291,7 @@ def _expert_fn(scene: Scene, kinematics: str, cfg: ex.ExpertConfig):
     (action [B,14], expert state, primitive [B,2], event valid [B,2])."""
     mjx_model = scene.mjx_model("jax")
     ex._constants(scene)  # its cache holds arrays: fill it outside any trace so none leaks a tracer
-    template = mjx.make_data(scene.model, impl="jax")
+    template = mjx.make_data(scene.mjx_layout_model(), impl="jax")
 
     def one(frames, slot_class, es, cmds):
         mm = slot_model(scene, mjx_model, slot_class)

@@ -98,7 +98,7 @@ class DualArmEnv:
     # ---- physics state -------------------------------------------------------------------------
     def _home_data(self) -> mjx.Data:
         """Home pose after MuJoCo C forward, so positions, frames and cameras are valid from tick 0."""
-        m = self.scene.model
+        m = self.scene.mjx_layout_model()
         d = mujoco.MjData(m)
         d.qpos[:] = self.scene.home_qpos()
         d.ctrl[:] = self.scene.home_qpos14

@@ -17,6 +17,7 @@ keeps above them), so the arm-arm pairs are 6 x 6. Visual-only geoms have contyp
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import os
@@ -322,11 +323,27 @@ class Scene:
         """The MJX model (cached per impl; default cfg.impl). impl 'warp' needs warp-lang."""
         return _mjx_model(self, impl or self.cfg.impl)
 
+    def mjx_layout_model(self) -> mujoco.MjModel:
+        """The C model with the MJX model's Jacobian layout (`sim.mjx_jacobian`): what mjx.make_data /
+        put_data must see for their Data to match mjx.step's (a dense qM is [nv, nv], a sparse one [nM])."""
+        return _mjx_layout_model(self)
+
+
+@functools.lru_cache(maxsize=8)
+def _mjx_layout_model(scene: Scene) -> mujoco.MjModel:
+    jac = {"auto": mujoco.mjtJacobian.mjJAC_AUTO, "dense": mujoco.mjtJacobian.mjJAC_DENSE,
+           "sparse": mujoco.mjtJacobian.mjJAC_SPARSE}[scene.cfg.mjx_jacobian]
+    if scene.model.opt.jacobian == jac:
+        return scene.model
+    model = copy.copy(scene.model)     # a copy: the C model (mujoco.rollout, the CPU path) keeps the MJCF's
+    model.opt.jacobian = jac
+    return model
+
 
 @functools.lru_cache(maxsize=8)
 def _mjx_model(scene: Scene, impl: str):
     from mujoco import mjx
-    return mjx.put_model(scene.model, impl=impl)
+    return mjx.put_model(_mjx_layout_model(scene), impl=impl)
 
 
 def build_scene(cfg: SimConfig) -> Scene:

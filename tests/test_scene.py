@@ -96,6 +96,17 @@ def test_loads_in_mjx_jax(scene):
     np.testing.assert_allclose(np.asarray(d.site_xpos), c.site_xpos, atol=1e-5)
 
 
+def test_mjx_jacobian_layout_applies_to_the_mjx_model_only():
+    from mujoco.mjx._src import support
+    sc = {j: build_scene(SimConfig(num_slots=8, mjx_jacobian=j)) for j in ("auto", "dense", "sparse")}
+    assert sc["auto"].model.nv == 64                    # past MJX's nv >= 60 switch to sparse under auto
+    assert [support.is_sparse(sc[j].mjx_model("jax")) for j in ("auto", "dense", "sparse")] == [True, False, True]
+    for s in sc.values():                               # MuJoCo C (mujoco.rollout) keeps the MJCF's layout
+        assert s.model.opt.jacobian == mujoco.mjtJacobian.mjJAC_AUTO
+    with pytest.raises(ConfigError, match="sim.mjx_jacobian"):
+        check_section(SimConfig(mjx_jacobian="block"), "sim")
+
+
 def test_loads_in_mjx_warp(scene):
     pytest.importorskip("warp")
     from mujoco import mjx

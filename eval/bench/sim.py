@@ -1,8 +1,9 @@
 """World throughput: env ticks/s of the batched dual-arm world, with the MuJoCo C reference.
 
 Columns (each a row per impl x batch): `physics` (env.step, joint targets held),
-`camera` (physics + the 64x64 RGB-D head camera), `full` (physics + camera +
-scripted expert + arm-arm contact queries over the expert's plan), `mujoco_c`
+`camera` (physics + the 64x64 RGB-D head camera), `expert` (physics + scripted
+expert + arm-arm contact queries over the expert's plan, no camera: the issue's
+120 K / 820 K goal), `full` (`expert` + the camera), `mujoco_c`
 (`mujoco.rollout.rollout` of the same MJCF on all cores and on one thread), and
 `c_expert`: the C-backed env (`sim_mjx.cpu_env`, MuJoCo C worlds on all cores)
 driven by the jitted JAX expert, beside `mujoco.rollout` alone replaying the
@@ -10,7 +11,8 @@ same controls on the same cores (the two interleaved, median of `--repeats`;
 `ratio` = median over repeats of C path ticks/s / rollout-alone ticks/s).
 A tick is one 50 Hz control step (`substeps` physics steps). `--contact-budget`
 times the MJX columns under several contact budgets in one run (points/pairs:
-`sim.max_contact_points` / `sim.max_geom_pairs`, 0/0 = every contact slot).
+`sim.max_contact_points` / `sim.max_geom_pairs`, 0/0 = every contact slot), and
+`--jacobian` under several MJX Jacobian layouts (`sim.mjx_jacobian`).
 """
 from __future__ import annotations
 
@@ -19,7 +21,7 @@ import os
 import time
 
 HELP = "env ticks/s: physics, +camera, +expert+contact queries, vs mujoco.rollout"
-COLUMNS = ("physics", "camera", "full", "mujoco_c", "c_expert")
+COLUMNS = ("physics", "camera", "expert", "full", "mujoco_c", "c_expert")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -33,6 +35,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--contact-budget", default="", help="comma list of MJX contact budgets POINTS/PAIRS "
                    "(sim.max_contact_points / sim.max_geom_pairs; 0/0 = none), e.g. 64/16,0/0 "
                    "(default: the SimConfig defaults)")
+    p.add_argument("--jacobian", default="auto", help="comma list of MJX Jacobian layouts (sim.mjx_jacobian): "
+                   "auto, dense, sparse")
     p.add_argument("--cpu-kinematics", default="host", help="comma list of frame sources for c_expert: "
                    "host (mj_kinematics per world), jax (mjx.kinematics in the jitted expert)")
     p.add_argument("--out", default="runs/bench", help="directory for sim.md / sim.jsonl")
@@ -75,7 +79,7 @@ def _tick_fn(env, column: str, scene, ticks: int):
                                  expert.command(1, expert.receptacle_target(scene, "tray"), cmd_id=1))
 
     def one(s, es):
-        if column != "full":
+        if column in ("physics", "camera"):
             return env.step(s, home), es
         mm = env.model_for(s.info)
         action, es, info = expert.expert_step(scene, mm, s.pipeline_state, es, cmds)
@@ -105,15 +109,15 @@ def _init(env, scene, batch: int):
     return jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(0), batch))
 
 
-def _time_jax(impl: str, column: str, batch: int, args, budget: tuple[int, int]) -> dict:
+def _time_jax(impl: str, column: str, batch: int, args, budget: tuple[int, int], jacobian: str = "auto") -> dict:
     import jax
 
     from eval.bench.common import time_call
     from sim_mjx.config import SimConfig
     from sim_mjx.env import DualArmEnv
 
-    cfg = SimConfig(num_envs=batch, impl=impl, num_slots=args.num_slots, camera=column != "physics",
-                    max_contact_points=budget[0], max_geom_pairs=budget[1])
+    cfg = SimConfig(num_envs=batch, impl=impl, num_slots=args.num_slots, camera=column in ("camera", "full"),
+                    max_contact_points=budget[0], max_geom_pairs=budget[1], mjx_jacobian=jacobian)
     env = DualArmEnv(cfg)
     fn = _tick_fn(env, column, env.scene, args.ticks)
     box = list(_init(env, env.scene, batch))
@@ -220,14 +224,15 @@ def run(args: argparse.Namespace) -> int:
     if not gpu:
         batches = [b for b in batches if b <= 256] or [256]  # shared CPU: cap the batch
     budgets = _budgets(args.contact_budget)
+    jacobians = _csv(args.jacobian, ("auto", "dense", "sparse"), "--jacobian")
     rows = []
     for b in batches:
         for impl in impls:
             for col in [c for c in columns if c not in ("mujoco_c", "c_expert")]:
-                for bud in budgets:
-                    row = {"impl": impl, "column": col, "batch": b, "budget": "%d/%d" % bud}
+                for bud, jac in [(bud, jac) for bud in budgets for jac in jacobians]:
+                    row = {"impl": impl, "column": col, "batch": b, "budget": "%d/%d" % bud, "jacobian": jac}
                     try:
-                        rows.append({**row, **_time_jax(impl, col, b, args, bud)})
+                        rows.append({**row, **_time_jax(impl, col, b, args, bud, jac)})
                     except Exception as e:  # an impl missing here (e.g. warp without a GPU) is a row, not a crash
                         rows.append({**row, "error": f"{type(e).__name__}: {e}"[:120]})
                     print(rows[-1], flush=True)
@@ -239,7 +244,7 @@ def run(args: argparse.Namespace) -> int:
             for kin in _csv(args.cpu_kinematics, ("host", "jax"), "--cpu-kinematics"):
                 rows += _time_c_expert(b, kin, args)
                 print(rows[-2], rows[-1], sep="\n", flush=True)
-    cols = ("impl", "column", "batch", "budget", "ticks_per_s", "ms_per_tick", "compile_s", "ratio", "error")
+    cols = ("impl", "column", "batch", "budget", "jacobian", "ticks_per_s", "ms_per_tick", "compile_s", "ratio", "error")
     rows = [{c: r.get(c, "") for c in cols} for r in rows]
     write_results(args.out, "sim", rows, header=f"ticks per call {args.ticks}, num_slots {args.num_slots}, "
                   "camera 64x64 (SimConfig defaults)\n")
