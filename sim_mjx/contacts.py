@@ -4,20 +4,21 @@ Supervision for the embodied-state head's collision flag ("are the arms on a
 colliding path given current and intended motion"). Pure JAX, vmappable.
 
 Geometry, per pair of collision geoms (spheres and capsules are treated as
-segments with a radius, boxes as boxes):
-  * segment-segment: closed form (clamped closest points) minus both radii;
-  * segment-box: the box's signed distance function is convex, so along a
-    segment it is a convex function of the segment parameter; a golden-section
-    search finds its minimum, minus the segment's radius;
-  * box-box: for separated convex polytopes a closest pair of points always has
-    one point on an edge of one box, so the distance is the minimum of
-    segment-box over the 24 edges of both boxes (plus their centre axes, for
-    overlaps).
-Exact (to float32 and search tolerance) wherever geoms are separated, and for
-penetrating sphere/capsule pairs. For a penetrating pair with a box the value
-is negative (the sign is exact) but its depth is the deepest point of an edge or
-segment, which differs from MuJoCo's contact depth beyond a few millimetres
-(tests/test_contacts.py checks all of this against mj_geomDistance).
+segments with a radius, boxes as boxes), closed forms with no iteration:
+  * segment-segment: clamped closest points, minus both radii;
+  * segment-box and box-box, separated: the nearest features of a segment and a
+    box (or of two boxes) are a segment endpoint or box corner against the other
+    shape (the box SDF there) or two edges (segment-segment over every edge
+    pair), so the minimum over those is the exact distance;
+  * overlapping (no separating axis among the face normals and the edge-edge
+    cross products: 6 axes for segment-box, 15 for box-box): minus the least
+    overlap over those axes, which is the exact penetration depth of convex
+    polytopes (the faces of their Minkowski difference have these normals).
+A capsule's value is the segment's minus its radius. Exact to float32 at any
+depth; MuJoCo's mj_geomDistance agrees for separated pairs, sphere/capsule pairs
+and box-box overlaps, while its capsule-box collider reports a shallower depth
+for deep overlaps (tests/test_contacts.py checks all of this, the depths also
+against a brute-force maximum over sampled directions).
 
 `plan_distance` runs forward kinematics (`mjx.kinematics`) of intended joint
 targets over the look-ahead horizon and labels a collision when the minimum
@@ -42,19 +43,15 @@ from sim_mjx import precision
 _G = mujoco.mjtGeom
 _SEGMENT = (int(_G.mjGEOM_SPHERE), int(_G.mjGEOM_CAPSULE))
 _BOX = int(_G.mjGEOM_BOX)
-GOLDEN_ITERS = 28  # interval shrinks by 0.618^28 ~ 1.4e-6 of the segment length
-_INVPHI = (np.sqrt(5.0) - 1.0) / 2.0
 
-# 12 box edges as (start, end) sign patterns on the half extents
+# 12 box edges as (start, end) sign patterns on the half extents, and the 8 corners
 _EDGE_SIGNS = np.array([[[-1 if k == a else sa * (1 if k == b else 0) + sb * (1 if k == c else 0)
                           for k in range(3)],
                          [1 if k == a else sa * (1 if k == b else 0) + sb * (1 if k == c else 0)
                           for k in range(3)]]
                         for a, b, c in ((0, 1, 2), (1, 2, 0), (2, 0, 1))
                         for sa in (-1, 1) for sb in (-1, 1)], np.float32)  # [12,2,3]
-# plus the 3 axis segments through the centre: they make face-to-face overlaps (where every
-# edge lies on the other box's surface) come out negative and deepen penetration estimates
-_EDGE_SIGNS = np.concatenate([_EDGE_SIGNS, np.stack([-np.eye(3), np.eye(3)], 1).astype(np.float32)])  # [15,2,3]
+_CORNER_SIGNS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float32)  # [8,3]
 
 
 # ----------------------------------------------------------------------------- primitives
@@ -88,48 +85,74 @@ def box_sdf(p, half):
     return outside + jnp.minimum(jnp.max(q, -1), 0.0)
 
 
+def _to_local(p, pos, mat):
+    """Points p [...,K,3] in the frame of a box (pos [...,3], mat [...,3,3])."""
+    return jnp.einsum("...ji,...kj->...ki", mat, p - pos[..., None, :])
+
+
 def segment_box_distance(a, b, box_pos, box_mat, half):
-    """Min signed distance from segment [a,b] (world [...,3]) to a box (pos [...,3], mat [...,3,3])."""
-    la = jnp.einsum("...ji,...j->...i", box_mat, a - box_pos)
-    lb = jnp.einsum("...ji,...j->...i", box_mat, b - box_pos)
+    """Signed distance from segment [a,b] (world [...,3]) to a box (pos [...,3], mat [...,3,3], half [...,3]).
 
-    def f(t):
-        return box_sdf(la + t[..., None] * (lb - la), half)
-
-    lo = jnp.zeros(la.shape[:-1])
-    hi = jnp.ones(la.shape[:-1])
-    c = hi - _INVPHI * (hi - lo)
-    d = lo + _INVPHI * (hi - lo)
-    fc, fd = f(c), f(d)
-
-    def body(_, s):
-        lo, hi, c, d, fc, fd = s
-        left = fc < fd                       # minimum lies in [lo, d]
-        lo, hi = jnp.where(left, lo, c), jnp.where(left, d, hi)
-        x = jnp.where(left, hi - _INVPHI * (hi - lo), lo + _INVPHI * (hi - lo))
-        fx = f(x)
-        c, d, fc, fd = (jnp.where(left, x, d), jnp.where(left, c, x),
-                        jnp.where(left, fx, fd), jnp.where(left, fc, fx))
-        return lo, hi, c, d, fc, fd
-
-    _, _, _, _, fc, fd = jax.lax.fori_loop(0, GOLDEN_ITERS, body, (lo, hi, c, d, fc, fd))
-    return jnp.minimum(jnp.minimum(fc, fd), jnp.minimum(f(lo * 0.0), f(hi * 0.0 + 1.0)))
+    Separated: exact, as the nearest point pair has a segment endpoint (the box SDF there) or a
+    box edge (closed-form segment distance to the 12 edges). Overlapping: minus the penetration
+    depth, the least overlap over the 6 separating axes (the box's face normals and the segment
+    direction crossed with each box axis: the face normals of their Minkowski difference).
+    A zero-length segment (a sphere's centre) reduces to the box SDF at that point.
+    """
+    ends = _to_local(jnp.stack([a, b], -2), box_pos, box_mat)              # [...,2,3] box frame
+    la, lb = ends[..., 0, :], ends[..., 1, :]
+    edges = jnp.asarray(_EDGE_SIGNS) * half[..., None, None, :]           # [...,12,2,3] box frame
+    d_edge = segment_segment_distance(la[..., None, :], lb[..., None, :], edges[..., 0, :], edges[..., 1, :])
+    separated = jnp.minimum(jnp.min(box_sdf(ends, half[..., None, :]), -1), jnp.min(d_edge, -1))
+    d = lb - la
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=d.dtype), d.shape[:-1] + (3, 3))
+    axes = jnp.concatenate([eye, jnp.cross(d[..., None, :], eye)], -2)     # [...,6,3]
+    norm = jnp.linalg.norm(axes, axis=-1)
+    valid = norm > 1e-3 * jnp.maximum(jnp.linalg.norm(d, axis=-1), 1e-9)[..., None]   # d along an axis
+    n = axes / jnp.maximum(norm, 1e-12)[..., None]
+    mid = 0.5 * (la + lb)
+    sep = (jnp.abs(jnp.sum(n * mid[..., None, :], -1)) - 0.5 * jnp.abs(jnp.sum(n * d[..., None, :], -1))
+           - jnp.sum(half[..., None, :] * jnp.abs(n), -1))
+    gap = jnp.max(jnp.where(valid, sep, -jnp.inf), -1)
+    return jnp.where(gap > 0, separated, gap)
 
 
 def box_edges(pos, mat, half):
-    """World endpoints [...,15,2,3] of the 12 edges and 3 centre axes of boxes (pos [...,3], mat [...,3,3])."""
+    """World endpoints [...,12,2,3] of the 12 edges of boxes (pos [...,3], mat [...,3,3], half [...,3])."""
     local = jnp.asarray(_EDGE_SIGNS) * half[..., None, None, :]
     return pos[..., None, None, :] + jnp.einsum("...ij,...ekj->...eki", mat, local)
 
 
 def box_box_distance(pos1, mat1, half1, pos2, mat2, half2):
-    """Signed distance between two boxes [...]: min over both boxes' edges of segment-box distance."""
+    """Signed distance between two boxes [...] (pos [...,3], mat [...,3,3], half extents [...,3]).
+
+    Separated (some separating axis among the 15 of the SAT): exact, as the nearest features of
+    two boxes are a corner and the other box (its SDF at the 8 corners, both ways) or two edges
+    (closed-form segment distance over the 12 x 12 edge pairs). Overlapping: minus the
+    penetration depth, the least overlap over the 15 axes (face normals of either box and the
+    edge-edge cross products), which is exact for convex polytopes.
+    """
+    corners = lambda pos, mat, half: pos[..., None, :] + jnp.einsum(  # noqa: E731
+        "...ij,...kj->...ki", mat, jnp.asarray(_CORNER_SIGNS) * half[..., None, :])
+    d_corner = jnp.minimum(
+        jnp.min(box_sdf(_to_local(corners(pos1, mat1, half1), pos2, mat2), half2[..., None, :]), -1),
+        jnp.min(box_sdf(_to_local(corners(pos2, mat2, half2), pos1, mat1), half1[..., None, :]), -1))
     e1, e2 = box_edges(pos1, mat1, half1), box_edges(pos2, mat2, half2)
-    bcast = lambda x: jnp.broadcast_to(x[..., None, :], x.shape[:-1] + (15, x.shape[-1]))  # noqa: E731
-    bcastm = lambda x: jnp.broadcast_to(x[..., None, :, :], x.shape[:-2] + (15, 3, 3))  # noqa: E731
-    d12 = segment_box_distance(e1[..., 0, :], e1[..., 1, :], bcast(pos2), bcastm(mat2), bcast(half2))
-    d21 = segment_box_distance(e2[..., 0, :], e2[..., 1, :], bcast(pos1), bcastm(mat1), bcast(half1))
-    return jnp.minimum(jnp.min(d12, -1), jnp.min(d21, -1))
+    d_edge = segment_segment_distance(e1[..., :, None, 0, :], e1[..., :, None, 1, :],
+                                      e2[..., None, :, 0, :], e2[..., None, :, 1, :])
+    separated = jnp.minimum(d_corner, jnp.min(d_edge, (-2, -1)))
+    # SAT: box axes are the columns of mat; separation along a unit axis n is |n.(p2-p1)| - r1 - r2
+    a1, a2 = jnp.swapaxes(mat1, -1, -2), jnp.swapaxes(mat2, -1, -2)             # [...,3,3] rows = axes
+    cross = jnp.cross(a1[..., :, None, :], a2[..., None, :, :]).reshape(a1.shape[:-2] + (9, 3))
+    axes = jnp.concatenate([a1, a2, cross], -2)                                  # [...,15,3]
+    norm = jnp.linalg.norm(axes, axis=-1)
+    valid = norm > 1e-3                     # near-parallel edges: the face axes already cover them
+    n = axes / jnp.maximum(norm, 1e-3)[..., None]
+    radius = lambda a, half: jnp.sum(half[..., None, :] * jnp.abs(  # noqa: E731
+        jnp.einsum("...ak,...jk->...aj", n, a)), -1)
+    sep = jnp.abs(jnp.einsum("...ak,...k->...a", n, pos2 - pos1)) - radius(a1, half1) - radius(a2, half2)
+    gap = jnp.max(jnp.where(valid, sep, -jnp.inf), -1)
+    return jnp.where(gap > 0, separated, gap)
 
 
 # ----------------------------------------------------------------------------- pair tables

@@ -106,10 +106,43 @@ def test_matches_mujoco_near_contact_and_penetrating(scene, batched_pairs):
     assert sep.sum() > 1000 and (pen & (kinds == 2)).sum() > 50 and (pen & (kinds == 0)).sum() > 20
     # separated and shallow (< 2 mm) penetration: within 1 mm of MuJoCo for every pair kind
     np.testing.assert_array_less(np.abs(got - ref)[ref >= -2e-3], 1e-3)
-    # sphere/capsule pairs are exact at any depth
-    np.testing.assert_array_less(np.abs(got - ref)[pen & (kinds == 0)], 1e-3)
-    # deeper penetration of a pair with a box: the sign (hence the collision label) agrees
+    # sphere/capsule and box-box pairs agree at any depth (both exact penetration depths)
+    np.testing.assert_array_less(np.abs(got - ref)[pen & (kinds != 1)], 1e-3)
+    # capsule-box: MuJoCo's collider reports a shallower depth when deep; the sign (hence the
+    # collision label) agrees, and ours is the deeper one (the exact depth: next test)
     assert (got[pen] < 0).all()
+    assert (got - ref)[pen & (kinds == 1)].max() <= 1e-3
+
+
+def test_penetration_depth_is_the_least_overlap_over_all_directions():
+    """Segment-box and box-box overlaps: the value equals minus the penetration depth, the
+    smallest overlap of the two shapes' projections over every unit direction (brute force over
+    200 000 sampled directions: never above ours, and within the sampling resolution)."""
+    rng = np.random.default_rng(0)
+    dirs = rng.normal(size=(200_000, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    seg_box = jax.jit(contacts.segment_box_distance)
+    box_box = jax.jit(contacts.box_box_distance)
+    checked = [0, 0]
+    for _ in range(120):
+        half, mat = rng.uniform(0.01, 0.06, 3), np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        pos, c = rng.normal(0, 0.01, 3), rng.normal(0, 0.03, 3)
+        d = rng.normal(size=3)
+        d *= rng.uniform(0, 0.08) / np.linalg.norm(d)                 # segment c -/+ d (a point when short)
+        got = float(seg_box(*(jnp.asarray(x, jnp.float32) for x in (c - d, c + d, pos, mat, half))))
+        if got < 0:
+            # separation along n: centre gap - segment half-extent - box support
+            sep = np.abs(dirs @ (c - pos)) - np.abs(dirs @ d) - (np.abs(dirs @ mat) * half).sum(1)
+            assert sep.max() - 1e-5 <= got <= sep.max() + 1e-3, (got, sep.max())
+            checked[0] += 1
+        half2, mat2 = rng.uniform(0.01, 0.06, 3), np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        got = float(box_box(*(jnp.asarray(x, jnp.float32) for x in (pos, mat, half, c, mat2, half2))))
+        if got < 0:
+            sep = (np.abs(dirs @ (c - pos)) - (np.abs(dirs @ mat) * half).sum(1)
+                   - (np.abs(dirs @ mat2) * half2).sum(1))
+            assert sep.max() - 1e-5 <= got <= sep.max() + 1e-3, (got, sep.max())
+            checked[1] += 1
+    assert min(checked) >= 30, checked
 
 
 def test_segment_distance_closed_forms():
