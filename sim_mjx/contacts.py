@@ -101,7 +101,7 @@ def segment_box_distance(a, b, box_pos, box_mat, half):
     """
     ends = _to_local(jnp.stack([a, b], -2), box_pos, box_mat)              # [...,2,3] box frame
     la, lb = ends[..., 0, :], ends[..., 1, :]
-    edges = jnp.asarray(_EDGE_SIGNS) * half[..., None, None, :]           # [...,12,2,3] box frame
+    edges = _edges_local(half)                                             # [...,12,2,3] box frame
     d_edge = segment_segment_distance(la[..., None, :], lb[..., None, :], edges[..., 0, :], edges[..., 1, :])
     separated = jnp.minimum(jnp.min(box_sdf(ends, half[..., None, :]), -1), jnp.min(d_edge, -1))
     d = lb - la
@@ -117,10 +117,19 @@ def segment_box_distance(a, b, box_pos, box_mat, half):
     return jnp.where(gap > 0, separated, gap)
 
 
+def _edges_local(half):
+    """Endpoints [...,12,2,3] of the 12 edges of boxes of half extents [...,3], in the box frame."""
+    return jnp.asarray(_EDGE_SIGNS) * half[..., None, None, :]
+
+
 def box_edges(pos, mat, half):
     """World endpoints [...,12,2,3] of the 12 edges of boxes (pos [...,3], mat [...,3,3], half [...,3])."""
-    local = jnp.asarray(_EDGE_SIGNS) * half[..., None, None, :]
-    return pos[..., None, None, :] + jnp.einsum("...ij,...ekj->...eki", mat, local)
+    return pos[..., None, None, :] + jnp.einsum("...ij,...ekj->...eki", mat, _edges_local(half))
+
+
+def box_corners(pos, mat, half):
+    """World positions [...,8,3] of the 8 corners of boxes (pos [...,3], mat [...,3,3], half [...,3])."""
+    return pos[..., None, :] + jnp.einsum("...ij,...kj->...ki", mat, jnp.asarray(_CORNER_SIGNS) * half[..., None, :])
 
 
 def box_box_distance(pos1, mat1, half1, pos2, mat2, half2):
@@ -132,11 +141,9 @@ def box_box_distance(pos1, mat1, half1, pos2, mat2, half2):
     penetration depth, the least overlap over the 15 axes (face normals of either box and the
     edge-edge cross products), which is exact for convex polytopes.
     """
-    corners = lambda pos, mat, half: pos[..., None, :] + jnp.einsum(  # noqa: E731
-        "...ij,...kj->...ki", mat, jnp.asarray(_CORNER_SIGNS) * half[..., None, :])
     d_corner = jnp.minimum(
-        jnp.min(box_sdf(_to_local(corners(pos1, mat1, half1), pos2, mat2), half2[..., None, :]), -1),
-        jnp.min(box_sdf(_to_local(corners(pos2, mat2, half2), pos1, mat1), half1[..., None, :]), -1))
+        jnp.min(box_sdf(_to_local(box_corners(pos1, mat1, half1), pos2, mat2), half2[..., None, :]), -1),
+        jnp.min(box_sdf(_to_local(box_corners(pos2, mat2, half2), pos1, mat1), half1[..., None, :]), -1))
     e1, e2 = box_edges(pos1, mat1, half1), box_edges(pos2, mat2, half2)
     d_edge = segment_segment_distance(e1[..., :, None, 0, :], e1[..., :, None, 1, :],
                                       e2[..., None, :, 0, :], e2[..., None, :, 1, :])
