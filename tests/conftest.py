@@ -1,4 +1,5 @@
-"""Shared test setup: fp32 on CPU, a persistent compilation cache in a temp dir."""
+"""Shared test setup: fp32 on CPU, a persistent compilation cache in a temp dir, and XLA's
+cheapest code generation except where a test is marked `optimized`."""
 from __future__ import annotations
 
 import os
@@ -7,13 +8,37 @@ import tempfile
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("ARMS_PROGRESS", "0")
 os.environ.setdefault("ARMS_JAX_CACHE", os.path.join(tempfile.gettempdir(), "arms_jax_test_cache"))
+# Most tests run small programs once, so compiling is most of their time: LLVM at -O0
+# (jax_disable_most_optimizations) took the suite from 1404 s to 1301 s on 2 cores. The few tests
+# whose programs run for long are marked `optimized` and compile with XLA's defaults. Set here, so
+# subprocesses (the CLI, the 8-device mesh) inherit it.
+os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
 from arms_jax.plumbing import compile_cache  # noqa: E402
 
 compile_cache.enable()
 
+import jax  # noqa: E402
+
+jax.config.update("jax_disable_most_optimizations",
+                  os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"].strip().lower() in ("1", "true"))
+
 
 import pytest  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _optimized_compiles(request):
+    """Tests marked `optimized` compile with XLA's full code generation (they run long programs)."""
+    if request.node.get_closest_marker("optimized") is None:
+        yield
+        return
+    before = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", False)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_disable_most_optimizations", before)
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -21,5 +46,4 @@ def _release_compiled_programs():
     """Drop each module's in-memory jit caches when it ends (the persistent cache keeps them on
     disk): the whole suite in one process otherwise holds every program it ever compiled."""
     yield
-    import jax
     jax.clear_caches()

@@ -185,6 +185,7 @@ def test_labels_retry_and_give_up_when_object_is_not_held():
 
 # ---- real pick-and-place in MJX (small batch; the full table is sim_mjx.expert_eval) --------------
 
+@pytest.mark.optimized
 def test_pick_and_place_succeeds_in_mjx():
     from sim_mjx import expert_eval
     rows = expert_eval.evaluate(["red_block", "banana"], ["left", "right"], ["bin"], per_cell=1,

@@ -245,6 +245,7 @@ def test_vmap_over_memories_equals_per_sample():
             np.testing.assert_array_equal(x, y[b])
 
 
+@pytest.mark.optimized
 def test_million_writes_constant_size_and_pinned_recall():
     """10^6 writes under lax.scan: shapes fixed, counters exact, a pinned first write still recalled."""
     n, num_verbs, num_classes, cap = 10**6, 6, 17, 16

@@ -23,7 +23,7 @@ from train import dataset as ds
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-# Runs `steps` train steps on each mesh and prints the per-step losses as JSON.
+# Runs the train steps on the 8-device mesh and prints the per-step losses as JSON.
 _MULTI = """
 import json, sys
 sys.path.insert(0, {root!r})
@@ -31,9 +31,7 @@ from arms_jax.plumbing import compile_cache; compile_cache.enable({cache!r})
 import jax
 from tests.test_train_step import run_steps
 assert jax.device_count() == 8, jax.devices()
-out = {{"one": run_steps({data!r}, jax.devices()[:1], 1, 8),
-        "eight": run_steps({data!r}, jax.devices(), 2, 8)}}
-print("RESULT" + json.dumps(out))
+print("RESULT" + json.dumps(run_steps({data!r}, jax.devices(), 2, 8)))
 """
 
 
@@ -77,17 +75,26 @@ def one(data):
     return setup(data, jax.devices()[:1], 1, 4)
 
 
-def test_eight_devices_match_one(data):
+def test_eight_devices_match_one(data, tmp_path):
     """Tolerance: per-step losses within rtol 1e-5, final sum of squared params within rtol 1e-6
     (only the order of the float32 reductions differs between the meshes; measured: ~1e-7)."""
     from jax import config as jcfg
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
     script = _MULTI.format(root=ROOT, cache=jcfg.jax_compilation_cache_dir, data=str(data))
-    out = subprocess.run([sys.executable, "-c", script], env=env, cwd=ROOT, capture_output=True, text=True,
-                         timeout=1200)
-    assert out.returncode == 0, out.stderr[-3000:]
-    res = json.loads(out.stdout.split("RESULT", 1)[1])
-    a, b = res["one"], res["eight"]
+    # the 8-device process compiles while this one runs the same steps on its single device
+    # (its output goes to files: a full pipe would stall it until this process reads)
+    out, err = tmp_path / "stdout", tmp_path / "stderr"
+    with open(out, "w") as fo, open(err, "w") as fe:
+        proc = subprocess.Popen([sys.executable, "-c", script], env=env, cwd=ROOT, stdout=fo, stderr=fe, text=True)
+        try:
+            a = run_steps(data, jax.devices()[:1], 1, 8)
+            proc.wait(timeout=1200)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert proc.returncode == 0, err.read_text()[-3000:]
+    b = json.loads(out.read_text().split("RESULT", 1)[1])
     assert len(a["losses"]) == 3 and all(np.isfinite(a["losses"]))
     assert a["losses"][0] != a["losses"][2]  # training moved
     np.testing.assert_allclose(b["losses"], a["losses"], rtol=1e-5)
