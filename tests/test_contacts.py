@@ -27,6 +27,19 @@ def batched_pairs(scene):
     return jax.jit(jax.vmap(lambda x, m: contacts.pair_distances(scene, x, m, size)))
 
 
+@pytest.fixture(scope="module")
+def plan_cfg(scene):
+    """The look-ahead of the plan tests: 3 poses, 2 cm margin."""
+    return dataclasses.replace(scene.cfg, contact_horizon=3, contact_margin=0.02)
+
+
+@pytest.fixture(scope="module")
+def jitted_plan_distance(scene, plan_cfg):
+    """plan_distance on the jax MJX model (one compile for the module)."""
+    mm = scene.mjx_model("jax")
+    return jax.jit(lambda dd, p: contacts.plan_distance(scene, mm, dd, p, plan_cfg))
+
+
 def _random_arm_qpos(scene, rng, n):
     """n qpos with both arms at random joint angles; half the waists turned toward each other."""
     m = scene.model
@@ -157,8 +170,7 @@ def test_segment_distance_closed_forms():
     assert float(contacts.box_sdf(z, jnp.ones(3))) == -1.0
 
 
-def test_plan_distance_matches_per_pose_kinematics(scene):
-    cfg = dataclasses.replace(scene.cfg, contact_horizon=3, contact_margin=0.02)
+def test_plan_distance_matches_per_pose_kinematics(scene, batched_pairs, jitted_plan_distance):
     mm = scene.mjx_model("jax")
     m, d = scene.model, mujoco.MjData(scene.model)
     d.qpos[:] = scene.home_qpos()
@@ -170,27 +182,28 @@ def test_plan_distance_matches_per_pose_kinematics(scene):
     plan[1:, 7] = 1.2
     plan[2:, 1] = 0.6
     plan[2:, 8] = 0.6
-    min_dist, collide = jax.jit(lambda dd, p: contacts.plan_distance(scene, mm, dd, p, cfg))(dx, jnp.asarray(plan))
+    min_dist, collide = jitted_plan_distance(dx, jnp.asarray(plan))
     assert min_dist.shape == (3,)
+    poses = []
     for k in range(3):
         dk = mujoco.MjData(m)
         dk.qpos[:] = np.asarray(contacts.plan_qpos(scene, jnp.asarray(d.qpos), jnp.asarray(plan[k])))
         mujoco.mj_kinematics(m, dk)
-        # forward kinematics agrees with MuJoCo C's (pair geometry is checked above)
-        ref = float(jnp.min(contacts.pair_distances(scene, jnp.asarray(dk.geom_xpos),
-                                                    jnp.asarray(dk.geom_xmat.reshape(-1, 3, 3)),
-                                                    jnp.asarray(m.geom_size))))
-        assert abs(float(min_dist[k]) - ref) < 1e-4
-        mj = min(mujoco.mj_geomDistance(m, dk, int(a), int(b), 10.0, None) for a, b in contacts.pair_table(scene).pairs)
-        assert (mj < 0) == (ref < 0)
+        poses.append((dk.geom_xpos.copy(), dk.geom_xmat.reshape(-1, 3, 3).copy(),
+                      min(mujoco.mj_geomDistance(m, dk, int(a), int(b), 10.0, None)
+                          for a, b in contacts.pair_table(scene).pairs)))
+    # forward kinematics agrees with MuJoCo C's (pair geometry is checked above)
+    ref = np.asarray(batched_pairs(jnp.asarray(np.stack([x for x, _, _ in poses]), jnp.float32),
+                                   jnp.asarray(np.stack([r for _, r, _ in poses]), jnp.float32))).min(-1)
+    np.testing.assert_allclose(min_dist, ref, atol=1e-4)
+    assert [mj < 0 for _, _, mj in poses] == [r < 0 for r in ref]
     assert float(min_dist[0]) > 0.02 > float(min_dist[2])  # the plan brings the arms into contact
-    now = float(contacts.arm_distance(scene, mm, dx))
+    now = float(jax.jit(lambda dd: contacts.arm_distance(scene, mm, dd))(dx))
     assert bool(collide) == (min(now, float(min_dist.min())) < 0.02)
 
 
-def test_solo_plan_distance_moves_one_arm_at_a_time(scene):
+def test_solo_plan_distance_moves_one_arm_at_a_time(scene, plan_cfg, jitted_plan_distance):
     """solo[a, h]: arm a at plan[h], the other where it stands, against MuJoCo C on exactly that qpos."""
-    cfg = dataclasses.replace(scene.cfg, contact_horizon=3, contact_margin=0.02)
     mm = scene.mjx_model("jax")
     m, d = scene.model, mujoco.MjData(scene.model)
     q0 = scene.home_qpos()
@@ -204,9 +217,9 @@ def test_solo_plan_distance_moves_one_arm_at_a_time(scene):
     plan[1:, 8] = 0.5                            # ...but leans in
     plan[1:, 0] = -0.7                           # the left arm swings toward it
     plan[2:, 1] = 0.5
-    f = jax.jit(lambda dd, p: contacts.solo_plan_distance(scene, mm, dd, p, cfg))
+    f = jax.jit(lambda dd, p: contacts.solo_plan_distance(scene, mm, dd, p, plan_cfg))
     min_dist, collide, solo, now = f(dx, jnp.asarray(plan))
-    ref_joint = contacts.plan_distance(scene, mm, dx, jnp.asarray(plan), cfg)
+    ref_joint = jitted_plan_distance(dx, jnp.asarray(plan))
     np.testing.assert_allclose(min_dist, ref_joint[0], atol=1e-6)
     assert bool(collide) == bool(ref_joint[1]) and solo.shape == (2, 3)
     pairs = contacts.pair_table(scene).pairs
