@@ -97,8 +97,8 @@ def test_batch_equals_single(real):
     scene, d, mm = real
     dx = mjx.put_data(scene.model, d)
     d2 = jax.tree.map(lambda x: jnp.stack([x, x]), dx)
-    rgb_b, depth_b, seg_b = camera.render_batch(scene, mm, d2, CFG)
-    rgb, depth, seg = camera.render(scene, mm, dx, CFG)
+    rgb_b, depth_b, seg_b = jax.jit(lambda m, dd: camera.render_batch(scene, m, dd, CFG))(mm, d2)
+    rgb, depth, seg = jax.jit(lambda m, dd: camera.render(scene, m, dd, CFG))(mm, dx)
     assert rgb_b.shape == (2,) + rgb.shape
     np.testing.assert_array_equal(seg_b[1], seg)
     np.testing.assert_array_equal(rgb_b[0], rgb)
