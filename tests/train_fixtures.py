@@ -1,6 +1,9 @@
 """Small datasets shaped like `arms data build` output (no physics) and tiny run configs for the training tests."""
 from __future__ import annotations
 
+import atexit
+import shutil
+import tempfile
 from pathlib import Path
 
 import jax
@@ -64,8 +67,24 @@ def fake_rollout(program, seed: int, ticks: int) -> oracle.TickRecord:
 _STATE_SCENE = type("S", (), {"home_qpos14": np.zeros(14), "finger_travel": FINGER_TRAVEL})()
 
 
+_BUILT: dict[tuple[int, int], Path] = {}
+
+
 def make_dataset(path: Path, streams_n: int = 5, ticks: int = 40) -> Path:
-    """`streams_n` shards written by `train.build.to_record` (families A..D in turn; B and C hold a recall)."""
+    """`streams_n` shards written by `train.build.to_record` (families A..D in turn; B and C hold a recall).
+
+    Built once per process and shape (10-20 s each time), then copied into `path`: the build is
+    deterministic, and every caller gets a directory of its own to write into."""
+    key = (streams_n, ticks)
+    if key not in _BUILT:
+        tmp = tempfile.mkdtemp(prefix="arms_test_data_")
+        atexit.register(shutil.rmtree, tmp, True)
+        _BUILT[key] = _build_dataset(Path(tmp) / "data", streams_n, ticks)
+    shutil.copytree(_BUILT[key], path, dirs_exist_ok=True)
+    return path
+
+
+def _build_dataset(path: Path, streams_n: int, ticks: int) -> Path:
     cfg = config.to_dict(config.preset("tiny"))
     comp = composer(ticks)
     os = jax.tree.map(np.asarray, oracle.init(_STATE_SCENE))
