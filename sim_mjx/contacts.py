@@ -223,27 +223,44 @@ def _segment(xpos, xmat, size, g):
     return c - half[..., None] * axis, c + half[..., None] * axis, size[g[0], 0]
 
 
+PAIR_KINDS = ("seg_seg", "seg_box", "box_box")
+
+
+def pair_distances_by_kind(scene: Any, geom_xpos, geom_xmat, geom_size,
+                           kinds: tuple[str, ...] = PAIR_KINDS) -> dict[str, jax.Array]:
+    """{kind: f32[N_kind]} signed distances of the (left, right) arm geom pairs of each shape kind in
+    `kinds` (PAIR_KINDS; empty kinds left out), in `pair_table(scene)`'s per-kind order.
+
+    geom_xpos [ngeom,3], geom_xmat [ngeom,3,3] (mjx Data), geom_size [ngeom,3] (mjx Model).
+    """
+    tb = pair_table(scene)
+    capsule = scene.model.geom_type == _G.mjGEOM_CAPSULE
+
+    def seg(g):
+        return _segment(geom_xpos, geom_xmat, geom_size, (g, capsule[g]))
+    out = {}
+    if "seg_seg" in kinds and len(tb.seg_seg):
+        a1, b1, r1 = seg(tb.seg_seg[:, 0])
+        a2, b2, r2 = seg(tb.seg_seg[:, 1])
+        out["seg_seg"] = segment_segment_distance(a1, b1, a2, b2) - r1 - r2
+    if "seg_box" in kinds and len(tb.seg_box):
+        a, b, r = seg(tb.seg_box[:, 0])
+        bx = tb.seg_box[:, 1]
+        out["seg_box"] = segment_box_distance(a, b, geom_xpos[bx], geom_xmat[bx], geom_size[bx]) - r
+    if "box_box" in kinds and len(tb.box_box):
+        g1, g2 = tb.box_box[:, 0], tb.box_box[:, 1]
+        out["box_box"] = box_box_distance(geom_xpos[g1], geom_xmat[g1], geom_size[g1],
+                                          geom_xpos[g2], geom_xmat[g2], geom_size[g2])
+    return out
+
+
 def pair_distances(scene: Any, geom_xpos, geom_xmat, geom_size) -> jax.Array:
     """f32[P] signed distance of every (left, right) arm geom pair, in `pair_table(scene).pairs` order.
 
     geom_xpos [ngeom,3], geom_xmat [ngeom,3,3] (mjx Data), geom_size [ngeom,3] (mjx Model).
     """
-    tb = pair_table(scene)
-    types = scene.model.geom_type
-    out = []
-    if len(tb.seg_seg):
-        a1, b1, r1 = _segment(geom_xpos, geom_xmat, geom_size, (tb.seg_seg[:, 0], types[tb.seg_seg[:, 0]] == _G.mjGEOM_CAPSULE))
-        a2, b2, r2 = _segment(geom_xpos, geom_xmat, geom_size, (tb.seg_seg[:, 1], types[tb.seg_seg[:, 1]] == _G.mjGEOM_CAPSULE))
-        out.append(segment_segment_distance(a1, b1, a2, b2) - r1 - r2)
-    if len(tb.seg_box):
-        s, bx = tb.seg_box[:, 0], tb.seg_box[:, 1]
-        a, b, r = _segment(geom_xpos, geom_xmat, geom_size, (s, types[s] == _G.mjGEOM_CAPSULE))
-        out.append(segment_box_distance(a, b, geom_xpos[bx], geom_xmat[bx], geom_size[bx]) - r)
-    if len(tb.box_box):
-        g1, g2 = tb.box_box[:, 0], tb.box_box[:, 1]
-        out.append(box_box_distance(geom_xpos[g1], geom_xmat[g1], geom_size[g1],
-                                    geom_xpos[g2], geom_xmat[g2], geom_size[g2]))
-    return jnp.concatenate(out)[jnp.asarray(tb.order)]
+    by_kind = pair_distances_by_kind(scene, geom_xpos, geom_xmat, geom_size)
+    return jnp.concatenate([by_kind[k] for k in PAIR_KINDS if k in by_kind])[jnp.asarray(pair_table(scene).order)]
 
 
 # ----------------------------------------------------------------------------- queries

@@ -25,35 +25,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="runs/bench")
 
 
-def _pair_groups(scene, geom_size):
-    """{kind: f(xpos [ngeom,3], xmat [ngeom,3,3]) -> distances} for each non-empty shape-kind group."""
-    from sim_mjx import contacts
-    tb = contacts.pair_table(scene)
-    capsule = scene.model.geom_type == int(contacts._G.mjGEOM_CAPSULE)
-
-    def seg(x, m, g):
-        return contacts._segment(x, m, geom_size, (g, capsule[g]))
-
-    def seg_seg(x, m):
-        a1, b1, r1 = seg(x, m, tb.seg_seg[:, 0])
-        a2, b2, r2 = seg(x, m, tb.seg_seg[:, 1])
-        return contacts.segment_segment_distance(a1, b1, a2, b2) - r1 - r2
-
-    def seg_box(x, m):
-        s, bx = tb.seg_box[:, 0], tb.seg_box[:, 1]
-        a, b, r = seg(x, m, s)
-        return contacts.segment_box_distance(a, b, x[bx], m[bx], geom_size[bx]) - r
-
-    def box_box(x, m):
-        g1, g2 = tb.box_box[:, 0], tb.box_box[:, 1]
-        return contacts.box_box_distance(x[g1], m[g1], geom_size[g1], x[g2], m[g2], geom_size[g2])
-
-    groups = {"seg_seg": seg_seg, "seg_box": seg_box, "box_box": box_box}
-    out = {k: f for k, f in groups.items() if len(getattr(tb, k))}
-    out["all"] = lambda x, m: contacts.pair_distances(scene, x, m, geom_size)
-    return out, {k: len(getattr(tb, k)) for k in groups}
-
-
 def run(args: argparse.Namespace) -> int:
     import jax
     import jax.numpy as jnp
@@ -86,8 +57,12 @@ def run(args: argparse.Namespace) -> int:
              ("plan_distance", jax.vmap(lambda s, p: contacts.plan_distance(sc, env.model_for(s.info),
                                                                               s.pipeline_state, p, env.cfg)), (s, plan)),
              ("plan_kinematics", poses, (s, plan))]
-    groups, counts = _pair_groups(sc, env.mjx_model.geom_size)
-    parts += [(f"pairs:{k}", jax.vmap(f), (xpos, xmat)) for k, f in groups.items()]
+    size, tb = env.mjx_model.geom_size, contacts.pair_table(sc)
+    counts = {k: len(getattr(tb, k)) for k in contacts.PAIR_KINDS}
+    for k in [k for k in contacts.PAIR_KINDS if counts[k]]:
+        f = lambda x, m, k=k: contacts.pair_distances_by_kind(sc, x, m, size, (k,))[k]  # noqa: E731
+        parts.append((f"pairs:{k}", jax.vmap(f), (xpos, xmat)))
+    parts.append(("pairs:all", jax.vmap(lambda x, m: contacts.pair_distances(sc, x, m, size)), (xpos, xmat)))
 
     rows = []
     for name, fn, inputs in parts:
