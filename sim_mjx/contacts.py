@@ -8,8 +8,13 @@ segments with a radius, boxes as boxes), closed forms with no iteration:
   * segment-segment: clamped closest points, minus both radii;
   * segment-box and box-box, separated: the nearest features of a segment and a
     box (or of two boxes) are a segment endpoint or box corner against the other
-    shape (the box SDF there) or two edges (segment-segment over every edge
-    pair), so the minimum over those is the exact distance;
+    shape (the box SDF there) or two edges. Of the edge pairs only one per pair
+    of edge directions can be nearest: the facet of the Minkowski difference
+    with normal n = u x v is the u-edge of one shape extreme along n against the
+    v-edge of the other extreme along -n. So segment-box takes 3 box edges
+    (not 12) and box-box 9 edge pairs (not 144), each with its runner-up kept
+    (the edge across the coordinate where n is nearly in a face plane and the
+    sign is unreliable); the minimum over these is the exact distance;
   * overlapping (no separating axis among the face normals and the edge-edge
     cross products: 6 axes for segment-box, 15 for box-box): minus the least
     overlap over those axes, which is the exact penetration depth of convex
@@ -29,6 +34,8 @@ against the other arm's current pose (whose motion causes a collision).
 from __future__ import annotations
 
 import dataclasses
+import functools
+import operator
 import threading
 from typing import Any, Optional
 
@@ -38,127 +45,168 @@ import mujoco
 import numpy as np
 
 from arms_jax.plumbing.errors import ConfigError, SimError
-from sim_mjx import precision
+from sim_mjx import precision, vec3
 
 _G = mujoco.mjtGeom
 _SEGMENT = (int(_G.mjGEOM_SPHERE), int(_G.mjGEOM_CAPSULE))
 _BOX = int(_G.mjGEOM_BOX)
 
-# 12 box edges as (start, end) sign patterns on the half extents, and the 8 corners
-_EDGE_SIGNS = np.array([[[-1 if k == a else sa * (1 if k == b else 0) + sb * (1 if k == c else 0)
-                          for k in range(3)],
-                         [1 if k == a else sa * (1 if k == b else 0) + sb * (1 if k == c else 0)
-                          for k in range(3)]]
-                        for a, b, c in ((0, 1, 2), (1, 2, 0), (2, 0, 1))
-                        for sa in (-1, 1) for sb in (-1, 1)], np.float32)  # [12,2,3]
+# the 8 corners of a box as sign patterns on its half extents
 _CORNER_SIGNS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float32)  # [8,3]
 
 
 # ----------------------------------------------------------------------------- primitives
+# Internally vectors are component tuples (sim_mjx.vec3) so that each query is elementwise and
+# fuses; the public functions take and return [...,3] arrays.
+
+_EPS_LEVI = np.zeros((3, 3, 3), np.float32)      # Levi-Civita: (u x v)_c = eps[c,a,b] u_a v_b
+for _c, _a, _b in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+    _EPS_LEVI[_c, _a, _b], _EPS_LEVI[_c, _b, _a] = 1.0, -1.0
+_EYE = np.eye(3, dtype=np.float32)
+_CAND = np.array([0.0, 1.0], np.float32)          # candidate 0: the extreme edge; 1: its runner-up
 
 
-def segment_segment_distance(p1, q1, p2, q2):
-    """Distance between segments [p1,q1] and [p2,q2] (points [...,3]) -> [...]. Closed form."""
-    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
-    a = jnp.sum(d1 * d1, -1)
-    e = jnp.sum(d2 * d2, -1)
-    f = jnp.sum(d2 * r, -1)
-    c = jnp.sum(d1 * r, -1)
-    b = jnp.sum(d1 * d2, -1)
+def _sum(xs):
+    """Sum of an iterable of arrays without Python's leading 0 + (one op fewer per sum)."""
+    return functools.reduce(operator.add, xs)
+
+
+def _sign(x):
+    return jnp.where(x >= 0, 1.0, -1.0)
+
+
+def _seg_seg(p1, q1, p2, q2):
+    """Distance between segments [p1,q1] and [p2,q2] (component tuples) -> [...]."""
+    d1, d2, r = vec3.sub(q1, p1), vec3.sub(q2, p2), vec3.sub(p1, p2)
+    a, e, b = vec3.dot(d1, d1), vec3.dot(d2, d2), vec3.dot(d1, d2)
+    f, c = vec3.dot(d2, r), vec3.dot(d1, r)
     eps = 1e-12
     denom = a * e - b * b
     # s on the first segment; degenerate (point) segments handled by the guards
     s = jnp.where(denom > eps * jnp.maximum(a * e, eps), jnp.clip((b * f - c * e) / jnp.maximum(denom, eps), 0, 1), 0.0)
-    t = jnp.where(e > eps, (b * s + f) / jnp.maximum(e, eps), 0.0)
-    # clamp t, then recompute s for the clamped t
-    t_c = jnp.clip(t, 0.0, 1.0)
-    s = jnp.where(a > eps, jnp.clip((b * t_c - c) / jnp.maximum(a, eps), 0.0, 1.0), 0.0)
-    t = t_c
-    diff = (p1 + s[..., None] * d1) - (p2 + t[..., None] * d2)
-    return jnp.sqrt(jnp.sum(diff * diff, -1))
+    t = jnp.clip(jnp.where(e > eps, (b * s + f) / jnp.maximum(e, eps), 0.0), 0.0, 1.0)
+    s = jnp.where(a > eps, jnp.clip((b * t - c) / jnp.maximum(a, eps), 0.0, 1.0), 0.0)  # for the clamped t
+    return vec3.norm(vec3.sub(vec3.add(p1, vec3.scale(d1, s)), vec3.add(p2, vec3.scale(d2, t))))
+
+
+def _box_sdf(p, half):
+    """Signed distance of local points p (tuple) to the box |x_i| <= half_i (negative inside)."""
+    q = tuple(jnp.abs(pc) - hc for pc, hc in zip(p, half))
+    outside = vec3.norm(vec3.lift(q, lambda c: jnp.maximum(c, 0.0)))
+    return outside + jnp.minimum(jnp.maximum(jnp.maximum(q[0], q[1]), q[2]), 0.0)
+
+
+def segment_segment_distance(p1, q1, p2, q2):
+    """Distance between segments [p1,q1] and [p2,q2] (points [...,3]) -> [...]. Closed form."""
+    return _seg_seg(*(vec3.split(x) for x in (p1, q1, p2, q2)))
 
 
 def box_sdf(p, half):
     """Signed distance of local points p[...,3] to the box |x_i| <= half_i (negative inside)."""
-    q = jnp.abs(p) - half
-    outside = jnp.sqrt(jnp.sum(jnp.maximum(q, 0.0) ** 2, -1))
-    return outside + jnp.minimum(jnp.max(q, -1), 0.0)
+    return _box_sdf(vec3.split(p), vec3.split(half))
 
 
-def _to_local(p, pos, mat):
-    """Points p [...,K,3] in the frame of a box (pos [...,3], mat [...,3,3])."""
-    return jnp.einsum("...ji,...kj->...ki", mat, p - pos[..., None, :])
+def _extreme_edge(n, axis, half):
+    """Start and end (component tuples, [..., 2]: candidate) of the box edge along the axis whose
+    one-hot is `axis` (tuple of 0/1 arrays) that is extreme along n (tuple, box frame): its other
+    two coordinates are sign(n) * half. Candidate 1 is the same edge with the other coordinate of
+    smaller |n| flipped: when n lies (nearly) in a face plane that sign is a tie and either edge of
+    the face may be the nearest; at most one coordinate can tie, so the two include the right one.
+    """
+    m = tuple(jnp.where(ax > 0, jnp.inf, jnp.abs(nc)) for ax, nc in zip(axis, n))
+    f0 = (m[0] <= m[1]) & (m[0] <= m[2])                                    # argmin, one-hot
+    f1 = ~f0 & (m[1] <= m[2])
+    flip = (f0, f1, ~f0 & ~f1)
+    cand = _CAND
+    s = tuple((_sign(nc) * (1.0 - ax) * hc)[..., None] * (1.0 - 2.0 * fl[..., None] * cand)
+              for nc, ax, hc, fl in zip(n, axis, half, flip))
+    along = tuple((ax * hc)[..., None] for ax, hc in zip(axis, half))
+    return vec3.sub(s, along), vec3.add(s, along)
 
 
 def segment_box_distance(a, b, box_pos, box_mat, half):
     """Signed distance from segment [a,b] (world [...,3]) to a box (pos [...,3], mat [...,3,3], half [...,3]).
 
     Separated: exact, as the nearest point pair has a segment endpoint (the box SDF there) or a
-    box edge (closed-form segment distance to the 12 edges). Overlapping: minus the penetration
-    depth, the least overlap over the 6 separating axes (the box's face normals and the segment
-    direction crossed with each box axis: the face normals of their Minkowski difference).
+    box edge; of the edges along box axis i only the one extreme toward the segment along
+    n_i = d x e_i can be nearest (`_extreme_edge`: 3 axes x 2 candidates, not all 12 edges).
+    Overlapping: minus the penetration depth, the least overlap over the 6 separating axes (the
+    box's face normals and the n_i: the face normals of their Minkowski difference).
     A zero-length segment (a sphere's centre) reduces to the box SDF at that point.
     """
-    ends = _to_local(jnp.stack([a, b], -2), box_pos, box_mat)              # [...,2,3] box frame
-    la, lb = ends[..., 0, :], ends[..., 1, :]
-    edges = _edges_local(half)                                             # [...,12,2,3] box frame
-    d_edge = segment_segment_distance(la[..., None, :], lb[..., None, :], edges[..., 0, :], edges[..., 1, :])
-    separated = jnp.minimum(jnp.min(box_sdf(ends, half[..., None, :]), -1), jnp.min(d_edge, -1))
-    d = lb - la
-    eye = jnp.broadcast_to(jnp.eye(3, dtype=d.dtype), d.shape[:-1] + (3, 3))
-    axes = jnp.concatenate([eye, jnp.cross(d[..., None, :], eye)], -2)     # [...,6,3]
-    norm = jnp.linalg.norm(axes, axis=-1)
-    valid = norm > 1e-3 * jnp.maximum(jnp.linalg.norm(d, axis=-1), 1e-9)[..., None]   # d along an axis
-    n = axes / jnp.maximum(norm, 1e-12)[..., None]
-    mid = 0.5 * (la + lb)
-    sep = (jnp.abs(jnp.sum(n * mid[..., None, :], -1)) - 0.5 * jnp.abs(jnp.sum(n * d[..., None, :], -1))
-           - jnp.sum(half[..., None, :] * jnp.abs(n), -1))
-    gap = jnp.max(jnp.where(valid, sep, -jnp.inf), -1)
+    rot, pos, h = vec3.split_mat(box_mat), vec3.split(box_pos), vec3.split(half)
+    la, lb = (vec3.unrotate(rot, vec3.sub(vec3.split(x), pos)) for x in (a, b))   # box frame
+    d, mid = vec3.sub(lb, la), vec3.scale(vec3.add(la, lb), 0.5)
+    # n_i = d x e_i, with the axis i as a trailing array axis: n_c[..., i] = eps[c,a,i] d_a
+    n = tuple(_sum(_EPS_LEVI[c, k, :] * d[k][..., None] for k in range(3) if k != c) for c in range(3))
+    toward_box = _sign(-vec3.dot(n, vec3.lift(mid, lambda x: x[..., None])))
+    start, end = _extreme_edge(vec3.scale(n, -toward_box), tuple(_EYE[:, k] for k in range(3)),
+                               vec3.lift(h, lambda x: x[..., None]))
+    ends = vec3.lift(la, lambda x: x[..., None, None]), vec3.lift(lb, lambda x: x[..., None, None])
+    d_edge = vec3.min_last(_seg_seg(*ends, start, end), 2)
+    separated = jnp.minimum(jnp.minimum(_box_sdf(la, h), _box_sdf(lb, h)), d_edge)
+    # separating axes: the faces, and the n_i (n_i . d = 0, so the segment adds no extent along them)
+    face = [jnp.abs(mid[k]) - 0.5 * jnp.abs(d[k]) - h[k] for k in range(3)]
+    norm = vec3.norm(n)
+    valid = norm > 1e-3 * jnp.maximum(vec3.norm(d), 1e-9)[..., None]      # d along an axis
+    sep = (jnp.abs(vec3.dot(n, vec3.lift(mid, lambda x: x[..., None])))
+           - _sum(h[k][..., None] * jnp.abs(n[k]) for k in range(3))) / jnp.maximum(norm, 1e-12)
+    gap = functools.reduce(jnp.maximum, face + [vec3.max_last(jnp.where(valid, sep, -jnp.inf))])
     return jnp.where(gap > 0, separated, gap)
-
-
-def _edges_local(half):
-    """Endpoints [...,12,2,3] of the 12 edges of boxes of half extents [...,3], in the box frame."""
-    return jnp.asarray(_EDGE_SIGNS) * half[..., None, None, :]
-
-
-def box_edges(pos, mat, half):
-    """World endpoints [...,12,2,3] of the 12 edges of boxes (pos [...,3], mat [...,3,3], half [...,3])."""
-    return pos[..., None, None, :] + jnp.einsum("...ij,...ekj->...eki", mat, _edges_local(half))
-
-
-def box_corners(pos, mat, half):
-    """World positions [...,8,3] of the 8 corners of boxes (pos [...,3], mat [...,3,3], half [...,3])."""
-    return pos[..., None, :] + jnp.einsum("...ij,...kj->...ki", mat, jnp.asarray(_CORNER_SIGNS) * half[..., None, :])
 
 
 def box_box_distance(pos1, mat1, half1, pos2, mat2, half2):
     """Signed distance between two boxes [...] (pos [...,3], mat [...,3,3], half extents [...,3]).
 
-    Separated (some separating axis among the 15 of the SAT): exact, as the nearest features of
-    two boxes are a corner and the other box (its SDF at the 8 corners, both ways) or two edges
-    (closed-form segment distance over the 12 x 12 edge pairs). Overlapping: minus the
-    penetration depth, the least overlap over the 15 axes (face normals of either box and the
-    edge-edge cross products), which is exact for convex polytopes.
+    Computed in box 1's frame. Separated (some separating axis among the 15 of the SAT): exact,
+    as the nearest features of two boxes are a corner and the other box (its SDF at the 8
+    corners, both ways) or two edges; for edges along axes e_i of box 1 and b_j of box 2 only box
+    1's e_i-edge extreme along n = e_i x b_j (n pointing to box 2) against box 2's b_j-edge
+    extreme along -n can be nearest (`_extreme_edge`: 9 direction pairs x 2 x 2 candidates
+    instead of all 12 x 12 edge pairs; parallel e_i, b_j give n = 0 and are covered by the
+    corners). Overlapping: minus the penetration depth, the least overlap over the 15 axes (face
+    normals of either box and the edge-edge cross products), exact for convex polytopes.
     """
-    d_corner = jnp.minimum(
-        jnp.min(box_sdf(_to_local(box_corners(pos1, mat1, half1), pos2, mat2), half2[..., None, :]), -1),
-        jnp.min(box_sdf(_to_local(box_corners(pos2, mat2, half2), pos1, mat1), half1[..., None, :]), -1))
-    e1, e2 = box_edges(pos1, mat1, half1), box_edges(pos2, mat2, half2)
-    d_edge = segment_segment_distance(e1[..., :, None, 0, :], e1[..., :, None, 1, :],
-                                      e2[..., None, :, 0, :], e2[..., None, :, 1, :])
-    separated = jnp.minimum(d_corner, jnp.min(d_edge, (-2, -1)))
-    # SAT: box axes are the columns of mat; separation along a unit axis n is |n.(p2-p1)| - r1 - r2
-    a1, a2 = jnp.swapaxes(mat1, -1, -2), jnp.swapaxes(mat2, -1, -2)             # [...,3,3] rows = axes
-    cross = jnp.cross(a1[..., :, None, :], a2[..., None, :, :]).reshape(a1.shape[:-2] + (9, 3))
-    axes = jnp.concatenate([a1, a2, cross], -2)                                  # [...,15,3]
-    norm = jnp.linalg.norm(axes, axis=-1)
+    r1, r2 = vec3.split_mat(mat1), vec3.split_mat(mat2)
+    h1, h2 = vec3.split(half1), vec3.split(half2)
+    t = vec3.unrotate(r1, vec3.sub(vec3.split(pos2), vec3.split(pos1)))   # box 2's centre in frame 1
+    rel = vec3.relative(r1, r2)                                            # rel[k][j] = e_k . b_j
+    b = tuple(tuple(rel[k][j] for k in range(3)) for j in range(3))        # b[j]: box 2's axis j
+    # the same as arrays over j, per component k (elementwise from the matrices, no stack)
+    bj = tuple(_sum(mat1[..., c, k, None] * mat2[..., c, :] for c in range(3)) for k in range(3))
+    # corners: box 2's in frame 1 against box 1, box 1's in frame 2 against box 2
+    signs = _CORNER_SIGNS                                                  # [8,3]
+    coef2 = tuple(signs[:, j] * h2[j][..., None] for j in range(3))        # [...,8]
+    c2 = tuple(t[c][..., None] + _sum(coef2[j] * b[j][c][..., None] for j in range(3)) for c in range(3))
+    c1 = tuple(signs[:, k] * h1[k][..., None] - t[k][..., None] for k in range(3))
+    c1 = tuple(_sum(b[j][k][..., None] * c1[k] for k in range(3)) for j in range(3))
+    lift = lambda v, f: vec3.lift(v, f)  # noqa: E731
+    d_corner = jnp.minimum(vec3.min_last(_box_sdf(c2, lift(h1, lambda x: x[..., None]))),
+                           vec3.min_last(_box_sdf(c1, lift(h2, lambda x: x[..., None]))))
+    # n_ij = e_i x b_j as [...,3(i),3(j)]: n_c = eps[c,i,k] b_j,k
+    n = tuple(_sum(_EPS_LEVI[c, :, k][:, None] * bj[k][..., None, :] for k in range(3) if k != c)
+              for c in range(3))
+    n = vec3.scale(n, _sign(vec3.dot(n, lift(t, lambda x: x[..., None, None]))))   # toward box 2
+    n2 = tuple(_sum(n[c] * rel[c][j][..., None, None] for c in range(3)) for j in range(3))  # in frame 2
+    s1, e1 = _extreme_edge(n, tuple(_EYE[:, k][:, None] for k in range(3)), lift(h1, lambda x: x[..., None, None]))
+    l0, l1 = _extreme_edge(vec3.scale(n2, -1.0), tuple(_EYE[:, k] for k in range(3)),
+                           lift(h2, lambda x: x[..., None, None]))
+    to1 = lambda coef: tuple(t[c][..., None, None, None] + _sum(  # noqa: E731
+        coef[j] * rel[c][j][..., None, None, None] for j in range(3)) for c in range(3))
+    s2, e2 = to1(l0), to1(l1)
+    cand1, cand2 = (lambda x: x[..., :, None]), (lambda x: x[..., None, :])
+    d_edge = vec3.min_last(_seg_seg(lift(s1, cand1), lift(e1, cand1), lift(s2, cand2), lift(e2, cand2)), 4)
+    separated = jnp.minimum(d_corner, d_edge)
+    # SAT: box 1's faces, box 2's faces, the 9 edge-edge cross products
+    abs_rel = tuple(tuple(jnp.abs(x) for x in row) for row in rel)
+    face1 = [jnp.abs(t[k]) - h1[k] - _sum(h2[j] * abs_rel[k][j] for j in range(3)) for k in range(3)]
+    face2 = [jnp.abs(vec3.dot(b[j], t)) - h2[j] - _sum(h1[k] * abs_rel[k][j] for k in range(3)) for j in range(3)]
+    norm = vec3.norm(n)
     valid = norm > 1e-3                     # near-parallel edges: the face axes already cover them
-    n = axes / jnp.maximum(norm, 1e-3)[..., None]
-    radius = lambda a, half: jnp.sum(half[..., None, :] * jnp.abs(  # noqa: E731
-        jnp.einsum("...ak,...jk->...aj", n, a)), -1)
-    sep = jnp.abs(jnp.einsum("...ak,...k->...a", n, pos2 - pos1)) - radius(a1, half1) - radius(a2, half2)
-    gap = jnp.max(jnp.where(valid, sep, -jnp.inf), -1)
+    extent = (_sum(h1[k][..., None, None] * jnp.abs(n[k]) for k in range(3))
+              + _sum(h2[j][..., None, None] * jnp.abs(n2[j]) for j in range(3)))
+    cross = (jnp.abs(vec3.dot(n, lift(t, lambda x: x[..., None, None]))) - extent) / jnp.maximum(norm, 1e-3)
+    gap = functools.reduce(jnp.maximum, face1 + face2 + [vec3.max_last(jnp.where(valid, cross, -jnp.inf), 2)])
     return jnp.where(gap > 0, separated, gap)
 
 

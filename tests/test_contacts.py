@@ -158,6 +158,100 @@ def test_penetration_depth_is_the_least_overlap_over_all_directions():
     assert min(checked) >= 30, checked
 
 
+def _np_segment_distance(p1, q1, p2, q2):
+    """float64 reference: min of the four endpoint-to-segment distances and, where the closest
+    points of the two lines fall inside both segments, the line-line distance."""
+    def point_seg(x, a, b):
+        ab = b - a
+        t = np.clip(np.sum((x - a) * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-300), 0, 1)
+        return np.linalg.norm(x - (a + t[..., None] * ab), axis=-1)
+    best = np.minimum(np.minimum(point_seg(p1, p2, q2), point_seg(q1, p2, q2)),
+                      np.minimum(point_seg(p2, p1, q1), point_seg(q2, p1, q1)))
+    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
+    a, b, e = np.sum(d1 * d1, -1), np.sum(d1 * d2, -1), np.sum(d2 * d2, -1)
+    c, f = np.sum(d1 * r, -1), np.sum(d2 * r, -1)
+    den = a * e - b * b
+    ok = den > 1e-12 * a * e
+    s = np.where(ok, (b * f - c * e) / np.where(ok, den, 1), -1)
+    t = np.where(ok, (a * f - b * c) / np.where(ok, den, 1), -1)
+    inside = ok & (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
+    line = np.linalg.norm(p1 + s[..., None] * d1 - p2 - t[..., None] * d2, axis=-1)
+    return np.where(inside, np.minimum(best, line), best)
+
+
+def _np_box_features(pos, mat, half):
+    """Corners [N,8,3] and the 12 edges [N,12,2,3] of boxes, world frame, float64."""
+    signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+    corners = pos[:, None] + np.einsum("nij,nkj->nki", mat, signs * half[:, None])
+    edges = [(a, b) for a in range(8) for b in range(a + 1, 8) if np.abs(signs[a] - signs[b]).sum() == 2]
+    return corners, np.stack([np.stack([corners[:, a], corners[:, b]], 1) for a, b in edges], 1)
+
+
+def _np_box_sdf(x, pos, mat, half):
+    q = np.abs(np.einsum("nji,nkj->nki", mat, x - pos[:, None])) - half[:, None]
+    return np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(-1), 0)
+
+
+def _aligned_rotations(rng, n):
+    """Signed permutations, half of them turned about one of their axes: the poses where edge
+    directions lie exactly in the other box's face planes (sign ties)."""
+    out = []
+    for _ in range(n):
+        r = np.eye(3)[rng.permutation(3)] * rng.choice([-1, 1], 3)[:, None]
+        if rng.random() < 0.5:
+            k = rng.integers(3)
+            i, j = [x for x in range(3) if x != k]
+            t, turn = rng.uniform(0, 2 * np.pi), np.eye(3)
+            turn[i, i] = turn[j, j] = np.cos(t)
+            turn[i, j], turn[j, i] = -np.sin(t), np.sin(t)
+            r = turn @ r
+        out.append(r)
+    return np.array(out)
+
+
+def test_nearest_edge_selection_is_exact_at_aligned_and_random_poses():
+    """Separated segment-box and box-box distances (which evaluate only the edges that can be
+    nearest) against a float64 brute force over every corner and every edge (pair), on poses
+    with exact sign ties (axis-aligned boxes, centres on a 1 cm grid, long thin crossing boxes,
+    segments along an axis or in a face plane) and on random ones."""
+    rng = np.random.default_rng(3)
+    n = 3000
+    rand = np.linalg.qr(rng.normal(size=(n, 3, 3)))[0]
+    m1 = np.where((np.arange(n) % 3 == 0)[:, None, None], rand, _aligned_rotations(rng, n))
+    m2 = np.where((np.arange(n) % 3 == 0)[:, None, None], rand[::-1], _aligned_rotations(rng, n))
+    h1, h2 = rng.uniform(0.005, 0.06, (n, 3)), rng.uniform(0.005, 0.06, (n, 3))
+    long = rng.integers(3, size=n)
+    h1[np.arange(n) % 4 == 1, long[np.arange(n) % 4 == 1]] = 0.2
+    h2[np.arange(n) % 4 == 2, long[np.arange(n) % 4 == 2]] = 0.2
+    p1, p2 = np.zeros((n, 3)), rng.normal(0, 0.08, (n, 3))
+    p2[::2] = np.round(p2[::2] / 0.01) * 0.01
+    c1, e1 = _np_box_features(p1, m1, h1)
+    c2, e2 = _np_box_features(p2, m2, h2)
+    ref = np.minimum(np.minimum(_np_box_sdf(c1, p2, m2, h2).min(1), _np_box_sdf(c2, p1, m1, h1).min(1)),
+                     _np_segment_distance(e1[:, :, None, 0], e1[:, :, None, 1],
+                                          e2[:, None, :, 0], e2[:, None, :, 1]).min((1, 2)))
+    f32 = lambda *xs: [jnp.asarray(x, jnp.float32) for x in xs]  # noqa: E731
+    got = np.asarray(jax.jit(contacts.box_box_distance)(*f32(p1, m1, h1, p2, m2, h2)))
+    sep = (ref > 1e-4) & (got > 0)
+    assert sep.sum() > n // 2 and (got > 0).sum() - sep.sum() < 10
+    np.testing.assert_allclose(got[sep], ref[sep], atol=1e-5)
+    # segments: along a box axis, in a face plane, or random; a tenth of them points
+    d = np.eye(3)[rng.integers(3, size=n)] * rng.choice([-1, 1], (n, 1))
+    planar = rng.normal(size=(n, 3))
+    planar[np.arange(n), rng.integers(3, size=n)] = 0
+    d = np.where((np.arange(n) % 3 == 2)[:, None], planar, d)
+    d = np.where((np.arange(n) % 3 == 0)[:, None], rng.normal(size=(n, 3)), d)
+    d = d / np.linalg.norm(d, axis=1, keepdims=True) * np.where(np.arange(n) % 10 == 0, 0, 0.15)[:, None]
+    d = np.einsum("nij,nj->ni", m2, d)                           # in the box's frame as built
+    a, b = p2 - d, p2 + d
+    ca, cb = _np_box_sdf(a[:, None], p1, m1, h1)[:, 0], _np_box_sdf(b[:, None], p1, m1, h1)[:, 0]
+    ref = np.minimum(np.minimum(ca, cb), _np_segment_distance(a[:, None], b[:, None], e1[:, :, 0], e1[:, :, 1]).min(1))
+    got = np.asarray(jax.jit(contacts.segment_box_distance)(*f32(a, b, p1, m1, h1)))
+    sep = (ref > 1e-4) & (got > 0)
+    assert sep.sum() > n // 2 and (got > 0).sum() - sep.sum() < 10
+    np.testing.assert_allclose(got[sep], ref[sep], atol=1e-5)
+
+
 def test_segment_distance_closed_forms():
     z = jnp.zeros(3)
     # parallel segments 1 apart, crossing segments, and a point against a segment
