@@ -40,7 +40,7 @@ import numpy as np
 
 from arms_jax.plumbing.errors import ConfigError, SimError, did_you_mean
 from arms_jax.plumbing.sections import check_section
-from sim_mjx import precision
+from sim_mjx import precision, vec3
 
 BACKGROUND = -1
 LEFT_ARM = -2
@@ -152,6 +152,8 @@ def tables(scene: Any, cfg: Any) -> _Tables:
     m = scene.model
     group_ok = np.isin(m.geom_group, RENDER_GROUPS)
     geoms = np.nonzero(group_ok)[0]
+    # grouped by type (stable: id order within a type), so each type's geoms are one slice
+    geoms = geoms[np.argsort(m.geom_type[geoms], kind="stable")]
     bad = [g for g in geoms if int(m.geom_type[g]) not in _SUPPORTED]
     if bad:
         g = bad[0]
@@ -180,15 +182,17 @@ def tables(scene: Any, cfg: Any) -> _Tables:
 
 
 # ----------------------------------------------------------------------------- ray-primitive hits
-# Each takes local-frame ray origin o[..., 3], direction d[..., 3] (unit), size[..., 3] and
-# returns the first positive hit distance (inf on a miss or from inside).
+# Each takes the local-frame ray origin o and unit direction d as component tuples (sim_mjx.vec3;
+# o per geom [1,G], d per ray and geom [R,G]) and the geom size s (tuple [1,G]), and returns the
+# first positive hit distance [R,G] (inf on a miss or from inside). Component tuples keep the
+# R x G work elementwise, so XLA fuses it instead of materialising [R,G,3] reductions.
 
 _INF = jnp.inf
 
 
 def _sphere_t(o, d, r):
-    b = jnp.sum(o * d, -1)
-    c = jnp.sum(o * o, -1) - r * r
+    b = vec3.dot(o, d)
+    c = vec3.dot(o, o) - r * r
     disc = b * b - c
     t = -b - jnp.sqrt(jnp.maximum(disc, 0.0))
     return jnp.where((disc >= 0) & (t > 0) & (c > 0), t, _INF)
@@ -196,77 +200,103 @@ def _sphere_t(o, d, r):
 
 def _side_t(o, d, r, h):
     """Hit of the open cylinder x^2 + y^2 = r^2, |z| <= h."""
-    a = d[..., 0] ** 2 + d[..., 1] ** 2
-    b = o[..., 0] * d[..., 0] + o[..., 1] * d[..., 1]
-    c = o[..., 0] ** 2 + o[..., 1] ** 2 - r * r
+    a = d[0] * d[0] + d[1] * d[1]
+    b = o[0] * d[0] + o[1] * d[1]
+    c = o[0] * o[0] + o[1] * o[1] - r * r
     disc = b * b - a * c
     t = (-b - jnp.sqrt(jnp.maximum(disc, 0.0))) / jnp.maximum(a, 1e-12)
-    z = o[..., 2] + t * d[..., 2]
+    z = o[2] + t * d[2]
     return jnp.where((disc >= 0) & (a > 1e-12) & (t > 0) & (jnp.abs(z) <= h) & (c > 0), t, _INF)
 
 
-def _capsule_t(o, d, size):
-    r, h = size[..., 0], size[..., 1]
-    cap = jnp.stack([jnp.zeros_like(h), jnp.zeros_like(h), h], -1)
-    return jnp.minimum(_side_t(o, d, r, h),
-                       jnp.minimum(_sphere_t(o - cap, d, r), _sphere_t(o + cap, d, r)))
+def _capsule_t(o, d, s):
+    r, h = s[0], s[1]
+    return jnp.minimum(_side_t(o, d, r, h), jnp.minimum(_sphere_t((o[0], o[1], o[2] - h), d, r),
+                                                        _sphere_t((o[0], o[1], o[2] + h), d, r)))
 
 
-def _cylinder_t(o, d, size):
-    r, h = size[..., 0], size[..., 1]
+def _cylinder_t(o, d, s):
+    r, h = s[0], s[1]
     best = _side_t(o, d, r, h)
+    dz = jnp.where(jnp.abs(d[2]) < 1e-12, 1e-12, d[2])
     for sgn in (1.0, -1.0):
-        dz = jnp.where(jnp.abs(d[..., 2]) < 1e-12, 1e-12, d[..., 2])
-        t = (sgn * h - o[..., 2]) / dz
-        x, y = o[..., 0] + t * d[..., 0], o[..., 1] + t * d[..., 1]
-        ok = (t > 0) & (x * x + y * y <= r * r) & (sgn * o[..., 2] > h)
+        t = (sgn * h - o[2]) / dz
+        x, y = o[0] + t * d[0], o[1] + t * d[1]
+        ok = (t > 0) & (x * x + y * y <= r * r) & (sgn * o[2] > h)
         best = jnp.minimum(best, jnp.where(ok, t, _INF))
     return best
 
 
 def _box_t(o, d, s):
-    dd = jnp.where(jnp.abs(d) < 1e-12, 1e-12, d)
-    t1, t2 = (-s - o) / dd, (s - o) / dd
-    tmin = jnp.max(jnp.minimum(t1, t2), -1)
-    tmax = jnp.min(jnp.maximum(t1, t2), -1)
+    near, far = [], []
+    for k in range(3):
+        dd = jnp.where(jnp.abs(d[k]) < 1e-12, 1e-12, d[k])
+        t1, t2 = (-s[k] - o[k]) / dd, (s[k] - o[k]) / dd
+        near.append(jnp.minimum(t1, t2))
+        far.append(jnp.maximum(t1, t2))
+    tmin = jnp.maximum(jnp.maximum(near[0], near[1]), near[2])
+    tmax = jnp.minimum(jnp.minimum(far[0], far[1]), far[2])
     return jnp.where((tmin <= tmax) & (tmin > 0), tmin, _INF)
 
 
 def _ellipsoid_t(o, d, s):
-    os_, ds = o / s, d / s
-    a = jnp.sum(ds * ds, -1)
-    b = jnp.sum(os_ * ds, -1)
-    c = jnp.sum(os_ * os_, -1) - 1.0
+    os_, ds = tuple(a / b for a, b in zip(o, s)), tuple(a / b for a, b in zip(d, s))
+    a = vec3.dot(ds, ds)
+    b = vec3.dot(os_, ds)
+    c = vec3.dot(os_, os_) - 1.0
     disc = b * b - a * c
     t = (-b - jnp.sqrt(jnp.maximum(disc, 0.0))) / a
     return jnp.where((disc >= 0) & (t > 0) & (c > 0), t, _INF)
 
 
 def _plane_t(o, d, s):
-    dz = jnp.where(jnp.abs(d[..., 2]) < 1e-12, -1e-12, d[..., 2])
-    t = -o[..., 2] / dz
-    x, y = o[..., 0] + t * d[..., 0], o[..., 1] + t * d[..., 1]
-    inside = ((s[..., 0] <= 0) | (jnp.abs(x) <= s[..., 0])) & ((s[..., 1] <= 0) | (jnp.abs(y) <= s[..., 1]))
-    return jnp.where((o[..., 2] > 0) & (d[..., 2] < 0) & (t > 0) & inside, t, _INF)
+    dz = jnp.where(jnp.abs(d[2]) < 1e-12, -1e-12, d[2])
+    t = -o[2] / dz
+    x, y = o[0] + t * d[0], o[1] + t * d[1]
+    inside = ((s[0] <= 0) | (jnp.abs(x) <= s[0])) & ((s[1] <= 0) | (jnp.abs(y) <= s[1]))
+    return jnp.where((o[2] > 0) & (d[2] < 0) & (t > 0) & inside, t, _INF)
 
 
 def _mesh_t(o, d, fn, fd):
-    """Convex hull as an intersection of half-spaces n.x <= off; fn[..., F, 3], fd[..., F]."""
-    num = fd - jnp.einsum("...fi,...i->...f", fn, o)     # >= 0 where o is inside that face
-    den = jnp.einsum("...fi,...i->...f", fn, d)
-    valid = jnp.isfinite(fd)
+    """Convex hull as an intersection of half-spaces n.x <= off: fn (tuple [G,F]) and fd [G,F]
+    constants, o tuple [1,G], d tuple [R,G]; the face axis F is reduced last."""
+    o, d = vec3.lift(o, lambda x: x[..., None]), vec3.lift(d, lambda x: x[..., None])
+    num = fd - vec3.dot(fn, o)                                     # >= 0 where o is inside that face
+    den = vec3.dot(fn, d)
+    valid = np.isfinite(fd)
     t = num / jnp.where(jnp.abs(den) < 1e-12, 1e-12, den)
-    enter = jnp.max(jnp.where(valid & (den < 0), t, -_INF), -1)
-    leave = jnp.min(jnp.where(valid & (den > 0), t, _INF), -1)
-    parallel_out = jnp.any(valid & (jnp.abs(den) < 1e-12) & (num < 0), -1)
-    outside = jnp.any(valid & (num < 0), -1)
+    enter = vec3.max_last(jnp.where(valid & (den < 0), t, -_INF))
+    leave = vec3.min_last(jnp.where(valid & (den > 0), t, _INF))
+    parallel_out = vec3.max_last(valid & (jnp.abs(den) < 1e-12) & (num < 0))
+    outside = vec3.max_last(valid & (num < 0))
     return jnp.where((enter <= leave) & (enter > 0) & outside & ~parallel_out, enter, _INF)
 
 
-_T_FN = {int(_G.mjGEOM_SPHERE): lambda o, d, s: _sphere_t(o, d, s[..., 0]),
+_T_FN = {int(_G.mjGEOM_SPHERE): lambda o, d, s: _sphere_t(o, d, s[0]),
          int(_G.mjGEOM_CAPSULE): _capsule_t, int(_G.mjGEOM_CYLINDER): _cylinder_t,
          int(_G.mjGEOM_BOX): _box_t, int(_G.mjGEOM_ELLIPSOID): _ellipsoid_t,
          int(_G.mjGEOM_PLANE): _plane_t}
+
+
+def _nearest(t, index):
+    """(min, argmin) of t [R,K] over K, the argmin mapped through index int[K] (geom order)."""
+    k = jnp.argmin(t, -1)
+    return jnp.take_along_axis(t, k[:, None], -1)[:, 0], jnp.asarray(index, jnp.int32)[k]
+
+
+def _merge(parts):
+    """Tree-combine (t, index) pairs [R] keeping the smaller t, the lower index on ties (the
+    result does not depend on the order of `parts`)."""
+    while len(parts) > 1:
+        nxt = []
+        for k in range(0, len(parts) - 1, 2):
+            (ta, ia), (tb, ib) = parts[k], parts[k + 1]
+            a = (ta < tb) | ((ta == tb) & (ia <= ib))
+            nxt.append((jnp.where(a, ta, tb), jnp.where(a, ia, ib)))
+        if len(parts) % 2:
+            nxt.append(parts[-1])
+        parts = nxt
+    return parts[0]
 
 
 def _local_normal(p, typ, size, fn, fd):
@@ -328,27 +358,32 @@ def _render_jax(scene: Any, mjx_model: Any, data: Any, tb: _Tables, cam: int):
     xmat = data.geom_xmat[geoms]                       # [G,3,3]
     size = jnp.asarray(mjx_model.geom_size)[geoms]     # [G,3]
     rgba = _albedo(mjx_model, geoms)                   # [G,4]
+    visible = rgba[:, 3] > 0                           # alpha 0 hides a geom
     origin, cam_mat = camera_pose(scene, data, cam)
-    rays_w = jnp.asarray(tb.rays) @ cam_mat.T                      # [R,3] world directions
-    o_loc = jnp.einsum("gji,gj->gi", xmat, origin[None] - xpos)     # [G,3]
-    d_loc = jnp.einsum("gji,rj->rgi", xmat, rays_w)                 # [R,G,3]
-    t = jnp.full(d_loc.shape[:2], _INF)
-    for typ, fn in _T_FN.items():
+    rays_w = vec3.rotate(vec3.split_mat(cam_mat), vec3.split(jnp.asarray(tb.rays)))   # world, [R] each
+    o_all = vec3.unrotate(vec3.split_mat(xmat), vec3.sub(vec3.split(origin), vec3.split(xpos)))   # [G]
+    ray_col = vec3.lift(rays_w, lambda x: x[:, None])                                  # [R,1]
+    rows = vec3.split_mat(xmat)
+    parts = []
+    groups = [(typ, fn) for typ, fn in _T_FN.items()] + [(int(_G.mjGEOM_MESH), None)]
+    for typ, fn in groups:
         idx = np.nonzero(tb.types == typ)[0]
-        if idx.size:
-            t = t.at[:, idx].set(fn(o_loc[idx][None], d_loc[:, idx], size[idx][None]))
-    idx = np.nonzero(tb.types == _G.mjGEOM_MESH)[0]
-    if idx.size:
-        fn_, fd_ = jnp.asarray(tb.face_n[idx]), jnp.asarray(tb.face_d[idx])
-        t = t.at[:, idx].set(_mesh_t(o_loc[idx][None], d_loc[:, idx], fn_[None], fd_[None]))
-    visible = rgba[:, 3] > 0                                        # alpha 0 hides a geom
-    t = jnp.where(visible[None], t, _INF)
-    hit = jnp.argmin(t, -1)                                         # [R]
-    t_hit = jnp.take_along_axis(t, hit[:, None], -1)[:, 0]
+        if not idx.size:
+            continue
+        cut = slice(int(idx[0]), int(idx[-1]) + 1)          # contiguous: `tables` groups by type
+        row = lambda v: tuple(c[cut][None] for c in v)  # noqa: E731  ([1,G_k]: this type's geoms)
+        o_loc = row(o_all)
+        d_loc = vec3.unrotate(tuple(row(r) for r in rows), ray_col)                   # [R,G_k]
+        if fn is None:
+            t = _mesh_t(o_loc, d_loc, tuple(tb.face_n[idx][..., k] for k in range(3)), tb.face_d[idx])
+        else:
+            t = fn(o_loc, d_loc, row(vec3.split(size)))
+        parts.append(_nearest(jnp.where(visible[cut][None], t, _INF), idx))
+    t_hit, hit = _merge(parts)                                      # [R]: nearest hit, geom index
     miss = ~jnp.isfinite(t_hit)
     t_safe = jnp.where(miss, 0.0, t_hit)
-    d_hit = jnp.take_along_axis(d_loc, hit[:, None, None], 1)[:, 0]
-    p_loc = o_loc[hit] + t_safe[:, None] * d_hit
+    d_hit = vec3.join(vec3.unrotate(vec3.split_mat(xmat[hit]), rays_w))
+    p_loc = vec3.join(o_all)[hit] + t_safe[:, None] * d_hit
     n_loc = _local_normal(p_loc, jnp.asarray(tb.types)[hit], size[hit],
                           jnp.asarray(tb.face_n)[hit], jnp.asarray(tb.face_d)[hit])
     n_w = jnp.einsum("rij,rj->ri", xmat[hit], n_loc)

@@ -1,4 +1,4 @@
-"""Where the `expert` column's time goes: each part of one tick, timed alone on the same states.
+"""Where the `expert` and `full` columns' time goes: each part of one tick, timed alone on the same states.
 
     python -m eval.bench expert_parts --batch 64 --num-slots 8
 
@@ -8,14 +8,16 @@ plan), `plan_distance` (what the expert column adds per tick: forward
 kinematics at the sim.contact_horizon plan poses, then every arm-arm pair at
 each), `plan_kinematics` (the kinematics alone) and, per shape kind,
 `pairs:seg_seg`, `pairs:seg_box`, `pairs:box_box` and `pairs:all` over
-batch x horizon poses (the pair evaluations of one tick). States are the
-sim bench's (every slot filled, arms at home), the plan the expert's first.
+batch x horizon poses (the pair evaluations of one tick), and `camera` (the
+head camera's RGB-D + object-id frame: what the `full` column adds). States
+are the sim bench's (every slot filled, arms at home), the plan the expert's
+first.
 """
 from __future__ import annotations
 
 import argparse
 
-HELP = "the expert column's parts per tick: physics, expert step, plan kinematics, pair distances by kind"
+HELP = "a tick's parts: physics, expert step, plan kinematics, pair distances by kind, camera"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -32,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
     from arms_jax.plumbing import compile_cache
     from eval.bench.common import time_call, write_results
     from eval.bench.sim import _init
-    from sim_mjx import contacts, expert
+    from sim_mjx import camera, contacts, expert
     from sim_mjx.config import SimConfig
     from sim_mjx.env import DualArmEnv
 
@@ -63,6 +65,8 @@ def run(args: argparse.Namespace) -> int:
         f = lambda x, m, k=k: contacts.pair_distances_by_kind(sc, x, m, size, (k,))[k]  # noqa: E731
         parts.append((f"pairs:{k}", jax.vmap(f), (xpos, xmat)))
     parts.append(("pairs:all", jax.vmap(lambda x, m: contacts.pair_distances(sc, x, m, size)), (xpos, xmat)))
+    parts.append(("camera", jax.vmap(lambda s: camera.render(sc, env.model_for(s.info), s.pipeline_state, env.cfg)),
+                  (s,)))
 
     rows = []
     for name, fn, inputs in parts:
@@ -74,7 +78,8 @@ def run(args: argparse.Namespace) -> int:
                      "pairs_per_pose": counts.get(kind, sum(counts.values()) if kind == "all" else "")})
     total = {r["part"]: r["ms_per_tick"] for r in rows}
     for r in rows:
-        r["share_of_expert_column"] = r["ms_per_tick"] / (total["physics"] + total["expert"] + total["plan_distance"])
+        r["share_of_expert_column"] = ("" if r["part"] == "camera" else  # not in that column
+                                       r["ms_per_tick"] / (total["physics"] + total["expert"] + total["plan_distance"]))
     write_results(args.out, "expert_parts", rows,
                   header=f"One tick's parts at batch {args.batch}, {args.num_slots} slots, contact horizon {h}; "
                          "pairs:* over batch x horizon poses.\n")
