@@ -90,13 +90,14 @@ def inside(scene, name: str, pos: np.ndarray) -> np.ndarray:
 
 
 def evaluate(classes, arms, receptacles, per_cell: int, ticks: int, seed: int, chunk: int, log=print,
-             on_rows=None):
+             on_rows=None, sim: SimConfig = SimConfig()):
     """Run every (class, arm, receptacle) cell with `per_cell` envs; returns a list of row dicts.
 
     Envs run in jitted batches of `chunk` (rounded to whole cells); `on_rows(rows)` is called with the
     rows of the cells finished so far after each batch (so a long run leaves partial results).
+    `sim`: the world (its slots must host every class asked for).
     """
-    env = DualArmEnv(SimConfig())
+    env = DualArmEnv(sim)
     sc = env.scene
     cells = [(c, a, r) for r in receptacles for a in arms for c in classes]
     cid = np.repeat([objects.class_id(c) for c, _, _ in cells], per_cell).astype(np.int32)

@@ -40,6 +40,13 @@ def jitted_plan_distance(scene, plan_cfg):
     return jax.jit(lambda dd, p: contacts.plan_distance(scene, mm, dd, p, plan_cfg))
 
 
+@pytest.fixture(scope="module")
+def jitted_arm_distance(scene):
+    """arm_distance on the jax MJX model (eager it takes ~11 s: thousands of ops one by one)."""
+    mm = scene.mjx_model("jax")
+    return jax.jit(lambda dd: contacts.arm_distance(scene, mm, dd))
+
+
 def _random_arm_qpos(scene, rng, n):
     """n qpos with both arms at random joint angles; half the waists turned toward each other."""
     m = scene.model
@@ -134,26 +141,29 @@ def test_penetration_depth_is_the_least_overlap_over_all_directions():
     rng = np.random.default_rng(0)
     dirs = rng.normal(size=(200_000, 3))
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    seg_box = jax.jit(contacts.segment_box_distance)
-    box_box = jax.jit(contacts.box_box_distance)
-    checked = [0, 0]
+    cases = []
     for _ in range(120):
         half, mat = rng.uniform(0.01, 0.06, 3), np.linalg.qr(rng.normal(size=(3, 3)))[0]
         pos, c = rng.normal(0, 0.01, 3), rng.normal(0, 0.03, 3)
         d = rng.normal(size=3)
         d *= rng.uniform(0, 0.08) / np.linalg.norm(d)                 # segment c -/+ d (a point when short)
-        got = float(seg_box(*(jnp.asarray(x, jnp.float32) for x in (c - d, c + d, pos, mat, half))))
-        if got < 0:
-            # separation along n: centre gap - segment half-extent - box support
-            sep = np.abs(dirs @ (c - pos)) - np.abs(dirs @ d) - (np.abs(dirs @ mat) * half).sum(1)
-            assert sep.max() - 1e-5 <= got <= sep.max() + 1e-3, (got, sep.max())
-            checked[0] += 1
         half2, mat2 = rng.uniform(0.01, 0.06, 3), np.linalg.qr(rng.normal(size=(3, 3)))[0]
-        got = float(box_box(*(jnp.asarray(x, jnp.float32) for x in (pos, mat, half, c, mat2, half2))))
-        if got < 0:
-            sep = (np.abs(dirs @ (c - pos)) - (np.abs(dirs @ mat) * half).sum(1)
-                   - (np.abs(dirs @ mat2) * half2).sum(1))
-            assert sep.max() - 1e-5 <= got <= sep.max() + 1e-3, (got, sep.max())
+        cases.append((half, mat, pos, c, d, half2, mat2))
+    half, mat, pos, c, d, half2, mat2 = (np.array(x) for x in zip(*cases))
+    f32 = lambda *xs: [jnp.asarray(x, jnp.float32) for x in xs]  # noqa: E731
+    seg_box = np.asarray(jax.jit(contacts.segment_box_distance)(*f32(c - d, c + d, pos, mat, half)))
+    box_box = np.asarray(jax.jit(contacts.box_box_distance)(*f32(pos, mat, half, c, mat2, half2)))
+    checked = [0, 0]
+    for i in range(len(cases)):
+        if seg_box[i] < 0:
+            # separation along n: centre gap - segment half-extent - box support
+            sep = (np.abs(dirs @ (c[i] - pos[i])) - np.abs(dirs @ d[i]) - (np.abs(dirs @ mat[i]) * half[i]).sum(1))
+            assert sep.max() - 1e-5 <= seg_box[i] <= sep.max() + 1e-3, (seg_box[i], sep.max())
+            checked[0] += 1
+        if box_box[i] < 0:
+            sep = (np.abs(dirs @ (c[i] - pos[i])) - (np.abs(dirs @ mat[i]) * half[i]).sum(1)
+                   - (np.abs(dirs @ mat2[i]) * half2[i]).sum(1))
+            assert sep.max() - 1e-5 <= box_box[i] <= sep.max() + 1e-3, (box_box[i], sep.max())
             checked[1] += 1
     assert min(checked) >= 30, checked
 
@@ -264,8 +274,7 @@ def test_segment_distance_closed_forms():
     assert float(contacts.box_sdf(z, jnp.ones(3))) == -1.0
 
 
-def test_plan_distance_matches_per_pose_kinematics(scene, batched_pairs, jitted_plan_distance):
-    mm = scene.mjx_model("jax")
+def test_plan_distance_matches_per_pose_kinematics(scene, batched_pairs, jitted_plan_distance, jitted_arm_distance):
     m, d = scene.model, mujoco.MjData(scene.model)
     d.qpos[:] = scene.home_qpos()
     mujoco.mj_forward(m, d)
@@ -292,11 +301,11 @@ def test_plan_distance_matches_per_pose_kinematics(scene, batched_pairs, jitted_
     np.testing.assert_allclose(min_dist, ref, atol=1e-4)
     assert [mj < 0 for _, _, mj in poses] == [r < 0 for r in ref]
     assert float(min_dist[0]) > 0.02 > float(min_dist[2])  # the plan brings the arms into contact
-    now = float(jax.jit(lambda dd: contacts.arm_distance(scene, mm, dd))(dx))
+    now = float(jitted_arm_distance(dx))
     assert bool(collide) == (min(now, float(min_dist.min())) < 0.02)
 
 
-def test_solo_plan_distance_moves_one_arm_at_a_time(scene, plan_cfg, jitted_plan_distance):
+def test_solo_plan_distance_moves_one_arm_at_a_time(scene, plan_cfg, jitted_plan_distance, jitted_arm_distance):
     """solo[a, h]: arm a at plan[h], the other where it stands, against MuJoCo C on exactly that qpos."""
     mm = scene.mjx_model("jax")
     m, d = scene.model, mujoco.MjData(scene.model)
@@ -328,7 +337,7 @@ def test_solo_plan_distance_moves_one_arm_at_a_time(scene, plan_cfg, jitted_plan
             mujoco.mj_kinematics(m, dk)
             mj = min(mujoco.mj_geomDistance(m, dk, int(g1), int(g2), 10.0, None) for g1, g2 in pairs)
             assert abs(float(solo[a, k]) - mj) < 2e-3, (a, k, float(solo[a, k]), mj)
-    assert abs(float(now) - float(contacts.arm_distance(scene, mm, dx))) < 1e-6
+    assert abs(float(now) - float(jitted_arm_distance(dx))) < 1e-6
 
 
 def test_bad_plan_and_horizon(scene):
@@ -360,9 +369,6 @@ def test_world_math_traces_with_full_float32_matmul_precision(scene):
     dx = mjx.put_data(m, d)
     plan = jnp.tile(jnp.asarray(scene.home_qpos14, jnp.float32), (scene.cfg.contact_horizon, 1))
     with jax.default_matmul_precision("bfloat16"):                    # a caller's low default ...
-        text = str(jax.make_jaxpr(lambda dd, p: contacts.plan_distance(scene, mm, dd, p))(dx, plan))
-    assert text                                                      # (traced)
-    with jax.default_matmul_precision("bfloat16"):
         closed = jax.make_jaxpr(lambda dd, p: contacts.plan_distance(scene, mm, dd, p))(dx, plan)
     precs = _dot_precisions(closed.jaxpr)
     assert precs and all("HIGHEST" in str(p_) for p_ in precs)        # ... does not reach the world's dots

@@ -185,12 +185,13 @@ def test_labels_retry_and_give_up_when_object_is_not_held():
 
 # ---- real pick-and-place in MJX (small batch; the full table is sim_mjx.expert_eval) --------------
 
-@pytest.mark.optimized
 def test_pick_and_place_succeeds_in_mjx():
     from sim_mjx import expert_eval
+    # three slots (sphere, capsule, box kinds), no convex-mesh slot: a smaller physics program. At
+    # -O0 (no `optimized` marker) compile + run is 25.8 + 10.8 s against 47.5 + 3.0 s optimised.
     rows = expert_eval.evaluate(["red_block", "banana"], ["left", "right"], ["bin"], per_cell=1,
                                 ticks=ex.ExpertConfig().schedule_ticks + expert_eval.SETTLE_TICKS + 20,
-                                seed=1, chunk=4, log=lambda *_: None)
+                                seed=1, chunk=4, log=lambda *_: None, sim=SimConfig(num_slots=3))
     assert len(rows) == 4
     for r in rows:
         assert r["success"] == 1.0, r
