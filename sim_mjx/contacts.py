@@ -365,12 +365,21 @@ def plan_distance(scene: Any, mjx_model: Any, data: Any, plan, cfg: Optional[Any
     """
     cfg = scene.cfg if cfg is None else cfg
     h = check_plan(tuple(plan.shape), cfg)
-    geom_size = mjx_model.geom_size
     xpos, xmat = _plan_poses(scene, mjx_model, data, plan, h)
-    min_dist = jax.vmap(lambda x, m: jnp.min(pair_distances(scene, x, m, geom_size)))(xpos, xmat)
-    now = arm_distance(scene, mjx_model, data)
+    d = _min_distances(scene, mjx_model, data, [xpos], [xmat])
+    min_dist, now = d[:h], d[h]
     collide = (jnp.minimum(now, jnp.min(min_dist)) < cfg.contact_margin)
     return min_dist, collide
+
+
+def _min_distances(scene: Any, mjx_model: Any, data: Any, xpos: list, xmat: list) -> jax.Array:
+    """f32[K+1]: the min pair distance at each of the poses xpos [k_i,ngeom,3] / xmat [k_i,ngeom,3,3]
+    (concatenated, K = sum k_i) and, last, at data's current pose. One vmapped pair_distances over
+    all of them, so a program holds the pair geometry once (it is most of the compile)."""
+    allx = jnp.concatenate([*xpos, data.geom_xpos[None]])
+    allm = jnp.concatenate([*xmat, data.geom_xmat[None]])
+    size = mjx_model.geom_size
+    return jax.vmap(lambda x, m: jnp.min(pair_distances(scene, x, m, size)))(allx, allm)
 
 
 @precision.physics
@@ -387,22 +396,13 @@ def solo_plan_distance(scene: Any, mjx_model: Any, data: Any, plan, cfg: Optiona
     """
     cfg = scene.cfg if cfg is None else cfg
     h = check_plan(tuple(plan.shape), cfg)
-    geom_size = mjx_model.geom_size
     xpos, xmat = _plan_poses(scene, mjx_model, data, plan, h)
     left = np.zeros(scene.model.ngeom, bool)
     left[np.asarray(scene.arm_geoms[0], np.int64)] = True
-    own = np.stack([left, ~left])                                  # [2, ngeom]: arm a's geoms move
-
-    def dist(x, m):
-        return jnp.min(pair_distances(scene, x, m, geom_size))
-
-    def solo(mask):
-        mx = jnp.where(mask[None, :, None], xpos, data.geom_xpos[None])
-        mm = jnp.where(mask[None, :, None, None], xmat, data.geom_xmat[None])
-        return jax.vmap(dist)(mx, mm)
-
-    min_dist = jax.vmap(dist)(xpos, xmat)
-    solo_dist = jnp.stack([solo(own[0]), solo(own[1])])
-    now = arm_distance(scene, mjx_model, data)
+    own = [left, ~left]                                            # [ngeom]: arm a's geoms move
+    solo_x = [jnp.where(m[None, :, None], xpos, data.geom_xpos[None]) for m in own]
+    solo_m = [jnp.where(m[None, :, None, None], xmat, data.geom_xmat[None]) for m in own]
+    d = _min_distances(scene, mjx_model, data, [xpos, *solo_x], [xmat, *solo_m])
+    min_dist, solo_dist, now = d[:h], d[h:3 * h].reshape(2, h), d[3 * h]
     collide = (jnp.minimum(now, jnp.min(min_dist)) < cfg.contact_margin)
     return min_dist, collide, solo_dist, now
