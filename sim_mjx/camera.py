@@ -278,10 +278,10 @@ _T_FN = {int(_G.mjGEOM_SPHERE): lambda o, d, s: _sphere_t(o, d, s[0]),
          int(_G.mjGEOM_PLANE): _plane_t}
 
 
-def _nearest(t, index):
-    """(min, argmin) of t [R,K] over K, the argmin mapped through index int[K] (geom order)."""
+def _nearest(t, first: int):
+    """(min, argmin) of t [R,K] over K, the argmin as a geom index (the group starts at `first`)."""
     k = jnp.argmin(t, -1)
-    return jnp.take_along_axis(t, k[:, None], -1)[:, 0], jnp.asarray(index, jnp.int32)[k]
+    return jnp.take_along_axis(t, k[:, None], -1)[:, 0], k.astype(jnp.int32) + first
 
 
 def _merge(parts):
@@ -365,8 +365,7 @@ def _render_jax(scene: Any, mjx_model: Any, data: Any, tb: _Tables, cam: int):
     ray_col = vec3.lift(rays_w, lambda x: x[:, None])                                  # [R,1]
     rows = vec3.split_mat(xmat)
     parts = []
-    groups = [(typ, fn) for typ, fn in _T_FN.items()] + [(int(_G.mjGEOM_MESH), None)]
-    for typ, fn in groups:
+    for typ, fn in [*_T_FN.items(), (int(_G.mjGEOM_MESH), None)]:
         idx = np.nonzero(tb.types == typ)[0]
         if not idx.size:
             continue
@@ -375,10 +374,10 @@ def _render_jax(scene: Any, mjx_model: Any, data: Any, tb: _Tables, cam: int):
         o_loc = row(o_all)
         d_loc = vec3.unrotate(tuple(row(r) for r in rows), ray_col)                   # [R,G_k]
         if fn is None:
-            t = _mesh_t(o_loc, d_loc, tuple(tb.face_n[idx][..., k] for k in range(3)), tb.face_d[idx])
+            t = _mesh_t(o_loc, d_loc, tuple(tb.face_n[cut][..., k] for k in range(3)), tb.face_d[cut])
         else:
             t = fn(o_loc, d_loc, row(vec3.split(size)))
-        parts.append(_nearest(jnp.where(visible[cut][None], t, _INF), idx))
+        parts.append(_nearest(jnp.where(visible[cut][None], t, _INF), cut.start))
     t_hit, hit = _merge(parts)                                      # [R]: nearest hit, geom index
     miss = ~jnp.isfinite(t_hit)
     t_safe = jnp.where(miss, 0.0, t_hit)

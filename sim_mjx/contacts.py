@@ -117,8 +117,7 @@ def _extreme_edge(n, axis, half):
     f0 = (m[0] <= m[1]) & (m[0] <= m[2])                                    # argmin, one-hot
     f1 = ~f0 & (m[1] <= m[2])
     flip = (f0, f1, ~f0 & ~f1)
-    cand = _CAND
-    s = tuple((_sign(nc) * (1.0 - ax) * hc)[..., None] * (1.0 - 2.0 * fl[..., None] * cand)
+    s = tuple((_sign(nc) * (1.0 - ax) * hc)[..., None] * (1.0 - 2.0 * fl[..., None] * _CAND)
               for nc, ax, hc, fl in zip(n, axis, half, flip))
     along = tuple((ax * hc)[..., None] for ax, hc in zip(axis, half))
     return vec3.sub(s, along), vec3.add(s, along)
@@ -139,7 +138,8 @@ def segment_box_distance(a, b, box_pos, box_mat, half):
     d, mid = vec3.sub(lb, la), vec3.scale(vec3.add(la, lb), 0.5)
     # n_i = d x e_i, with the axis i as a trailing array axis: n_c[..., i] = eps[c,a,i] d_a
     n = tuple(_sum(_EPS_LEVI[c, k, :] * d[k][..., None] for k in range(3) if k != c) for c in range(3))
-    toward_box = _sign(-vec3.dot(n, vec3.lift(mid, lambda x: x[..., None])))
+    mid_i = vec3.lift(mid, lambda x: x[..., None])                        # broadcast over the axis i
+    toward_box = _sign(-vec3.dot(n, mid_i))
     start, end = _extreme_edge(vec3.scale(n, -toward_box), tuple(_EYE[:, k] for k in range(3)),
                                vec3.lift(h, lambda x: x[..., None]))
     ends = vec3.lift(la, lambda x: x[..., None, None]), vec3.lift(lb, lambda x: x[..., None, None])
@@ -149,7 +149,7 @@ def segment_box_distance(a, b, box_pos, box_mat, half):
     face = [jnp.abs(mid[k]) - 0.5 * jnp.abs(d[k]) - h[k] for k in range(3)]
     norm = vec3.norm(n)
     valid = norm > 1e-3 * jnp.maximum(vec3.norm(d), 1e-9)[..., None]      # d along an axis
-    sep = (jnp.abs(vec3.dot(n, vec3.lift(mid, lambda x: x[..., None])))
+    sep = (jnp.abs(vec3.dot(n, mid_i))
            - _sum(h[k][..., None] * jnp.abs(n[k]) for k in range(3))) / jnp.maximum(norm, 1e-12)
     gap = functools.reduce(jnp.maximum, face + [vec3.max_last(jnp.where(valid, sep, -jnp.inf))])
     return jnp.where(gap > 0, separated, gap)
@@ -167,35 +167,35 @@ def box_box_distance(pos1, mat1, half1, pos2, mat2, half2):
     corners). Overlapping: minus the penetration depth, the least overlap over the 15 axes (face
     normals of either box and the edge-edge cross products), exact for convex polytopes.
     """
-    r1, r2 = vec3.split_mat(mat1), vec3.split_mat(mat2)
+    r1 = vec3.split_mat(mat1)
     h1, h2 = vec3.split(half1), vec3.split(half2)
     t = vec3.unrotate(r1, vec3.sub(vec3.split(pos2), vec3.split(pos1)))   # box 2's centre in frame 1
-    rel = vec3.relative(r1, r2)                                            # rel[k][j] = e_k . b_j
-    b = tuple(tuple(rel[k][j] for k in range(3)) for j in range(3))        # b[j]: box 2's axis j
-    # the same as arrays over j, per component k (elementwise from the matrices, no stack)
+    # bj[k][..., j] = e_k . b_j (box 2's axes in frame 1, as arrays over j: no stack), rel[k][j] the same
     bj = tuple(_sum(mat1[..., c, k, None] * mat2[..., c, :] for c in range(3)) for k in range(3))
+    rel = tuple(vec3.split(row) for row in bj)
+    b = tuple(tuple(rel[k][j] for k in range(3)) for j in range(3))        # b[j]: box 2's axis j
     # corners: box 2's in frame 1 against box 1, box 1's in frame 2 against box 2
     signs = _CORNER_SIGNS                                                  # [8,3]
     coef2 = tuple(signs[:, j] * h2[j][..., None] for j in range(3))        # [...,8]
     c2 = tuple(t[c][..., None] + _sum(coef2[j] * b[j][c][..., None] for j in range(3)) for c in range(3))
     c1 = tuple(signs[:, k] * h1[k][..., None] - t[k][..., None] for k in range(3))
     c1 = tuple(_sum(b[j][k][..., None] * c1[k] for k in range(3)) for j in range(3))
-    lift = lambda v, f: vec3.lift(v, f)  # noqa: E731
-    d_corner = jnp.minimum(vec3.min_last(_box_sdf(c2, lift(h1, lambda x: x[..., None]))),
-                           vec3.min_last(_box_sdf(c1, lift(h2, lambda x: x[..., None]))))
+    d_corner = jnp.minimum(vec3.min_last(_box_sdf(c2, vec3.lift(h1, lambda x: x[..., None]))),
+                           vec3.min_last(_box_sdf(c1, vec3.lift(h2, lambda x: x[..., None]))))
     # n_ij = e_i x b_j as [...,3(i),3(j)]: n_c = eps[c,i,k] b_j,k
     n = tuple(_sum(_EPS_LEVI[c, :, k][:, None] * bj[k][..., None, :] for k in range(3) if k != c)
               for c in range(3))
-    n = vec3.scale(n, _sign(vec3.dot(n, lift(t, lambda x: x[..., None, None]))))   # toward box 2
+    n = vec3.scale(n, _sign(vec3.dot(n, vec3.lift(t, lambda x: x[..., None, None]))))   # toward box 2
     n2 = tuple(_sum(n[c] * rel[c][j][..., None, None] for c in range(3)) for j in range(3))  # in frame 2
-    s1, e1 = _extreme_edge(n, tuple(_EYE[:, k][:, None] for k in range(3)), lift(h1, lambda x: x[..., None, None]))
+    s1, e1 = _extreme_edge(n, tuple(_EYE[:, k][:, None] for k in range(3)), vec3.lift(h1, lambda x: x[..., None, None]))
     l0, l1 = _extreme_edge(vec3.scale(n2, -1.0), tuple(_EYE[:, k] for k in range(3)),
-                           lift(h2, lambda x: x[..., None, None]))
+                           vec3.lift(h2, lambda x: x[..., None, None]))
     to1 = lambda coef: tuple(t[c][..., None, None, None] + _sum(  # noqa: E731
         coef[j] * rel[c][j][..., None, None, None] for j in range(3)) for c in range(3))
     s2, e2 = to1(l0), to1(l1)
     cand1, cand2 = (lambda x: x[..., :, None]), (lambda x: x[..., None, :])
-    d_edge = vec3.min_last(_seg_seg(lift(s1, cand1), lift(e1, cand1), lift(s2, cand2), lift(e2, cand2)), 4)
+    d_edge = vec3.min_last(_seg_seg(vec3.lift(s1, cand1), vec3.lift(e1, cand1),
+                                    vec3.lift(s2, cand2), vec3.lift(e2, cand2)), 4)
     separated = jnp.minimum(d_corner, d_edge)
     # SAT: box 1's faces, box 2's faces, the 9 edge-edge cross products
     abs_rel = tuple(tuple(jnp.abs(x) for x in row) for row in rel)
@@ -205,7 +205,7 @@ def box_box_distance(pos1, mat1, half1, pos2, mat2, half2):
     valid = norm > 1e-3                     # near-parallel edges: the face axes already cover them
     extent = (_sum(h1[k][..., None, None] * jnp.abs(n[k]) for k in range(3))
               + _sum(h2[j][..., None, None] * jnp.abs(n2[j]) for j in range(3)))
-    cross = (jnp.abs(vec3.dot(n, lift(t, lambda x: x[..., None, None]))) - extent) / jnp.maximum(norm, 1e-3)
+    cross = (jnp.abs(vec3.dot(n, vec3.lift(t, lambda x: x[..., None, None]))) - extent) / jnp.maximum(norm, 1e-3)
     gap = functools.reduce(jnp.maximum, face1 + face2 + [vec3.max_last(jnp.where(valid, cross, -jnp.inf), 2)])
     return jnp.where(gap > 0, separated, gap)
 

@@ -73,12 +73,6 @@ def unrotate(m: Mat, v: Vec) -> Vec:
     return tuple(m[0][i] * v[0] + m[1][i] * v[1] + m[2][i] * v[2] for i in range(3))
 
 
-def relative(m1: Mat, m2: Mat) -> Mat:
-    """m1^T @ m2: the axes of frame 2 (columns) in frame 1."""
-    return tuple(tuple(m1[0][k] * m2[0][j] + m1[1][k] * m2[1][j] + m1[2][k] * m2[2][j] for j in range(3))
-                 for k in range(3))
-
-
 def _tree(op: Callable, x: jax.Array, n: int) -> jax.Array:
     """Reduce the last n axes of x with the binary `op` as a balanced tree over its entries (one
     slice each: ranges of the axis instead fuse worse and run several times slower on the CPU)."""
