@@ -47,3 +47,13 @@ def _release_compiled_programs():
     disk): the whole suite in one process otherwise holds every program it ever compiled."""
     yield
     jax.clear_caches()
+
+
+def pytest_xdist_auto_num_workers(config):
+    """`-n auto` (pyproject addopts): one worker per core, at most ARMS_TEST_WORKERS (default 2).
+
+    The suite is mostly single-threaded XLA compiles, so two workers on two cores took it from
+    ~1200-1400 s to ~940 s; each test file stays on one worker (--dist loadfile) so its module
+    fixtures compile once. `-n 0` runs everything in this process."""
+    cap = int(os.environ.get("ARMS_TEST_WORKERS", "2"))
+    return max(1, min(cap, os.cpu_count() or 1))
