@@ -303,12 +303,14 @@ def summarize(logs: Iterable[RolloutLog], cfg: EvalConfig = EvalConfig()) -> dic
     """Every metric per family and overall: {"families": {fam: row}, "overall": row}.
 
     A row maps each of METRICS (and PAUC@omega) to a percentage or None (not
-    applicable), `<metric>_n` to its applicable count, and `episodes`.
+    applicable), `<metric>_n` to its applicable count, and `episodes`. "eas_by_episode" maps
+    (family, episode) to that episode's EAS verdict (rows compared pairwise: `eval.paired`).
     """
     outs = [episode_outcome(log, cfg) for log in logs]
     fams = sorted({o.family for o in outs})
     return {"families": {f: aggregate([o for o in outs if o.family == f], cfg) for f in fams},
-            "overall": aggregate(outs, cfg)}
+            "overall": aggregate(outs, cfg),
+            "eas_by_episode": {(o.family, o.episode): bool(o.eas) for o in outs}}
 
 
 # ---------------------------------------------------------------- Probe metrics

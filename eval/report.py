@@ -6,7 +6,8 @@
 `eval.metrics.summarize` output of its logs. Writes
 
 * `report.md`: Table 2 (Recall, FG-Res, Hist, Concur, Overload, PAUC, EAS,
-  overall), EAS and every metric per family with applicable counts, the
+  overall), EAS and every metric per family with applicable counts, ARMS
+  against every other row episode by episode (`eval.paired`), the
   Probe table beside Online EAS (the Probe/Online dissociation), and `meta`;
 * `metrics.jsonl`: one record per (row, family or "overall") with every metric;
 * `metrics_bars.png` (one panel per metric, a bar per row) and
@@ -24,10 +25,12 @@ import numpy as np
 
 from arms_jax.plumbing.metrics_log import JsonlWriter
 from arms_jax.plumbing.rundir import atomic_write_bytes, atomic_write_text
+from eval import paired
 from eval.metrics import METRICS
 
 FAMILIES = ("A", "B", "C", "D")
 PROBE_COLUMNS = ("gate_paired", "recall_target", "primitive", "collision_f1")
+PAIRED_REF = "ARMS"  # the row every other is compared with episode by episode (eval.baselines.ARMS)
 
 
 def fmt(v: Optional[float]) -> str:
@@ -42,6 +45,19 @@ def table2(results: Mapping[str, dict]) -> str:
     for name, s in results.items():
         row = s["overall"]
         lines.append(f"| {name} | " + " | ".join(fmt(row[c]) for c in cols) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def paired_table(results: Mapping[str, dict], ref: str) -> str:
+    """Markdown: `ref` against every other row over the same episodes (eval.paired); '' without pairs."""
+    pairs = paired.against(results, ref)
+    if not pairs:
+        return ""
+    lines = [f"| Method | episodes | EAS {ref} − row (points) | {ref} only | row only | both | exact McNemar p |",
+             "|---|---:|---:|---:|---:|---:|---:|"]
+    for name, c in pairs.items():
+        lines.append(f"| {name} | {c['episodes']} | {c['diff']:+.1f} | {c['ref_only']} | {c['other_only']} | "
+                     f"{c['both']} | {c['p']:.3g} |")
     return "\n".join(lines) + "\n"
 
 
@@ -143,12 +159,15 @@ def eas_by_family_png(results: Mapping[str, dict]) -> bytes:
 
 def write_metrics_jsonl(path: Path, results: Mapping[str, dict], probe: Optional[Mapping[str, dict]] = None,
                         extra: Optional[Mapping[str, dict]] = None) -> None:
-    """One record per (row, family | overall); probe and per-row extra fields on the overall record."""
+    """One record per (row, family | overall); probe, per-row extra fields and the paired comparison
+    with PAIRED_REF (`paired_vs_<ref>`, eval.paired.compare) on the overall record."""
+    pairs = paired.against(results, PAIRED_REF)
     with JsonlWriter(path, mode="w") as w:
         for name, s in results.items():
             for fam, row in s["families"].items():
                 w.write({"row": name, "family": fam, **row})
             w.write({"row": name, "family": "overall", **s["overall"],
+                     **({f"paired_vs_{PAIRED_REF}": pairs[name]} if name in pairs else {}),
                      **({"probe": probe[name]} if probe and name in probe else {}),
                      **((extra or {}).get(name, {}))})
 
@@ -166,6 +185,11 @@ def write_report(out_dir: str | Path, results: Mapping[str, dict], probe: Option
     parts += ["\n## Table 2: all families\n", table2(results),
               "\nPercent over the applicable items (docs/METRICS.md); n/a: nothing applicable.\n",
               "\n## EAS per family\n", family_table(results, "EAS")]
+    pairs = paired_table(results, PAIRED_REF)
+    if pairs:
+        parts += [f"\n## {PAIRED_REF} against each row, episode by episode\n",
+                  f"Every row ran the same seeded episodes, so a difference is judged on the episodes "
+                  f"where exactly one of the two succeeded (eval.paired).\n\n", pairs]
     for m in METRICS:
         if m != "EAS":
             parts += [f"\n## {m} per family\n", family_table(results, m)]
