@@ -330,12 +330,18 @@ def evaluate(env, agent: Agent, comp: streams.Composer, cfg: EvalConfig, *, tick
 
 def evaluate_rows(env, agents: Sequence[Agent], comp: streams.Composer, cfg: EvalConfig, *, ticks: int,
                   batch: int, families: Sequence[str] = streams.FAMILIES, episodes: Optional[int] = None,
-                  chunk: int = 50, keep_runs: bool = False, first: int = 0) -> tuple[list[list[RolloutLog]],
-                                                                                    list[dict]]:
+                  chunk: int = 50, keep_runs: bool = False, first: int = 0,
+                  skip: Optional[Sequence[set]] = None,
+                  on_batch: Optional[Callable[[list[tuple[int, RolloutLog]]], None]] = None
+                  ) -> tuple[list[list[RolloutLog]], list[dict]]:
     """The plan's episodes of every agent (R agents of one program, `same_program`) as ONE rollout:
     the R x E (row, family, episode) triples, episode-major with the rows interleaved, in batches
     of `batch` envs, env b running its row's per-env params (`batch_params`). Episodes are seeded
     by (family, index) alone, so row r's logs equal `evaluate(env, agents[r], ...)` at this batch.
+
+    skip: per row, (family letter, episode index) pairs it already has (a resumed evaluation): they
+    leave the plan. on_batch: called after every batch with its (row index, log) pairs, so a caller
+    can keep them before the next batch runs (an interrupted evaluation loses one batch at most).
 
     Returns (logs [R][E], stats [R]): per row {"episodes" (its E), "ticks", "seconds" and
     "episodes_per_s" (of the whole shared rollout: R x E episodes), "nan_resets" and
@@ -349,7 +355,10 @@ def evaluate_rows(env, agents: Sequence[Agent], comp: streams.Composer, cfg: Eva
     require(not odd, "evaluate_rows agents", f"agents sharing {a0.name}'s program (same_program)", odd,
             ConfigError)
     R = len(agents)
-    plan = [(r, f, i) for f, i in episode_plan(cfg, families, episodes, first) for r in range(R)]
+    skip = [set()] * R if skip is None else [set(x) for x in skip]
+    require(len(skip) == R, "evaluate_rows skip", f"one set per agent ({R})", len(skip), ConfigError)
+    plan = [(r, f, i) for f, i in episode_plan(cfg, families, episodes, first) for r in range(R)
+            if (streams.FAMILIES[f], i) not in skip[r]]
     rxy = spec_lib.receptacle_xy(env.scene)
     logs: list[list[RolloutLog]] = [[] for _ in range(R)]
     seconds, nan_resets, full_ticks, kept, kept_rows = 0.0, [0] * R, [0] * R, [], []
@@ -368,10 +377,14 @@ def evaluate_rows(env, agents: Sequence[Agent], comp: streams.Composer, cfg: Eva
         seconds += run.seconds
         nan = run.records["nan_reset"].reshape(len(part), -1).sum(1)
         full = run.records["contact_full"].reshape(len(part), -1).sum(1)
+        done = []
         for r, lg, n, c in zip(rows, logs_from_run(run, a0, cfg, env.cfg.ctrl_dt, idx, rxy), nan, full):
             logs[r].append(lg)
+            done.append((r, lg))
             nan_resets[r] += int(n)
             full_ticks[r] += int(c)
+        if on_batch is not None:
+            on_batch(done)
         if keep_runs:
             kept.append(run)
             kept_rows += rows

@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import warnings
 from pathlib import Path
 from typing import Any, Mapping, NamedTuple, Optional, Sequence
 
@@ -397,14 +398,31 @@ def write_jsonl(path: str | os.PathLike, logs: Sequence[RolloutLog]) -> Path:
     return atomic_write_text(path, "".join(to_json(log) + "\n" for log in logs))
 
 
-def read_jsonl(path: str | os.PathLike) -> list[RolloutLog]:
-    """Inverse of `write_jsonl`; a bad line raises DataError naming the file and line."""
+def append_jsonl_many(batches: Mapping[str | os.PathLike, Sequence[RolloutLog]]) -> None:
+    """Append each file's logs (one JSON log per line), flushed to disk before returning. A kill
+    mid-write leaves at most a torn last line, which `read_jsonl(..., torn_tail_ok=True)` drops."""
+    for path, logs in batches.items():
+        if not logs:
+            continue
+        with open(path, "a", encoding="utf-8") as f:
+            f.write("".join(to_json(log) + "\n" for log in logs))
+            f.flush()
+            os.fsync(f.fileno())
+
+
+def read_jsonl(path: str | os.PathLike, torn_tail_ok: bool = False) -> list[RolloutLog]:
+    """Inverse of `write_jsonl`; a bad line raises DataError naming the file and line, except, with
+    `torn_tail_ok`, an unterminated last line (an append cut short), which is dropped with a warning."""
     out = []
     with open(path, encoding="utf-8") as f:
-        for i, line in enumerate(f, 1):
-            if line.strip():
-                try:
-                    out.append(from_json(line))
-                except DataError as e:
-                    raise DataError(f"{path}:{i}: {e}") from None
+        lines = f.readlines()
+    for i, line in enumerate(lines, 1):
+        if line.strip():
+            try:
+                out.append(from_json(line))
+            except DataError as e:
+                if torn_tail_ok and i == len(lines) and not line.endswith("\n"):
+                    warnings.warn(f"{path}:{i}: dropped a torn last line ({e})", RuntimeWarning)
+                    continue
+                raise DataError(f"{path}:{i}: {e}") from None
     return out

@@ -27,7 +27,7 @@ from arms_jax.plumbing.errors import CheckpointError, ConfigError, did_you_mean
 from eval import baselines, online, report
 from eval.diagnose import failure_table
 from eval.metrics import summarize
-from eval.rollout_log import write_jsonl
+from eval.rollout_log import append_jsonl_many, write_jsonl
 
 SUITES = ("table2", "long")
 
@@ -148,22 +148,37 @@ def _agent(st: _Setup, row: str, instructions: Optional[str]):
                                 st.ecfg.split, instructions)
 
 
-def reusable_logs(out: Path, row: str, families: Sequence[str], episodes: int, ticks: int
-                  ) -> Optional[tuple[list, dict]]:
-    """(logs, run statistics) of `row` already in out/logs when they are exactly the planned
-    episodes (families x indices 0..episodes-1, `ticks` long), else None (the row must run)."""
-    import json
-
+def planned_logs(out: Path, row: str, families: Sequence[str], episodes: int, ticks: int) -> list:
+    """The logs of `row` in out/logs that belong to the plan (families x indices 0..episodes-1, `ticks`
+    long), in plan order; [] without a file. Others are set aside with a warning, and so is a torn
+    last line (a run killed while appending a batch)."""
     from eval.rollout_log import read_jsonl
     path = out / "logs" / f"{slug(row)}.jsonl"
     if not path.exists():
-        return None
-    logs = read_jsonl(path)
-    want = {(f, i) for f in families for i in range(episodes)}
-    got = {(log.family, log.spec.episode) for log in logs}
-    if got != want or len(logs) != len(want) or any(log.arm_distance.shape[0] != ticks for log in logs):
-        warnings.warn(f"{path}: holds other episodes than planned ({len(logs)} logs; want families "
-                      f"{''.join(families)} x {episodes} of {ticks} ticks); the row runs again", RuntimeWarning)
+        return []
+    logs = read_jsonl(path, torn_tail_ok=True)
+    order = {(f, i): k for k, (f, i) in enumerate((f, i) for f in families for i in range(episodes))}
+    keep = {}
+    for log in logs:
+        key = (log.family, log.spec.episode)
+        if key in order and key not in keep and log.arm_distance.shape[0] == ticks:
+            keep[key] = log
+    if len(keep) != len(logs):
+        warnings.warn(f"{path}: holds other episodes than planned ({len(logs)} logs, {len(keep)} of them planned; "
+                      f"want families {''.join(families)} x {episodes} of {ticks} ticks); the others are set "
+                      f"aside and the missing episodes run", RuntimeWarning)
+    return [keep[k] for k in sorted(keep, key=order.get)]
+
+
+def reusable_logs(out: Path, row: str, families: Sequence[str], episodes: int, ticks: int
+                  ) -> Optional[tuple[list, dict]]:
+    """(logs, run statistics) of `row` already in out/logs when they are exactly the planned
+    episodes (`planned_logs` holds all of them and nothing else), else None (the row must run)."""
+    import json
+
+    path = out / "logs" / f"{slug(row)}.jsonl"
+    logs = planned_logs(out, row, families, episodes, ticks)
+    if len(logs) != len(families) * episodes:
         return None
     stats_path = path.with_suffix(".stats.json")
     stats = json.loads(stats_path.read_text()) if stats_path.exists() else {"episodes": len(logs)}
@@ -188,15 +203,18 @@ def _evaluate_rows(st: _Setup, out: Path, families: Sequence[str], instructions:
 
     from arms_jax.plumbing.rundir import atomic_write_json
     (out / "logs").mkdir(parents=True, exist_ok=True)
-    extra, kept, row_logs = {}, {}, {}
+    extra, kept, row_logs, have = {}, {}, {}, {}
     todo = []
+    E = st.ecfg.episodes_per_family
     for r in st.rows:
-        old = reusable_logs(out, r, families, st.ecfg.episodes_per_family, st.ticks) if resume else None
+        old = reusable_logs(out, r, families, E, st.ticks) if resume else None
         if old is not None:
             row_logs[r], stats = old
             extra[r] = {**stats, "read_back": True}
         else:
             todo.append(r)
+            # a resumed row keeps the planned episodes it has and runs only the others
+            have[r] = planned_logs(out, r, families, E, st.ticks) if resume else []
     agents = [_agent(st, r, instructions) for r in todo]
     # the Oracle row runs on its own env (no camera): never in a learned row's group
     envs = [st.oracle_env if r == baselines.ORACLE else st.env for r in todo]
@@ -206,14 +224,27 @@ def _evaluate_rows(st: _Setup, out: Path, families: Sequence[str], instructions:
         group_agents = [by_row[r][0] for r in group]
         row_env = by_row[group[0]][1]
         assert all(by_row[r][1] is row_env for r in group)
-        want = [k for k in keep_records if k in group_agents[0].record]
+        # a row kept by a resume keeps no per-tick records: its old episodes' runs are gone
+        want = [k for k in keep_records if k in group_agents[0].record and not any(have[r] for r in group)]
+        paths = [out / "logs" / f"{slug(r)}.jsonl" for r in group]
+        for r, path in zip(group, paths):   # the file holds exactly what is kept from here on
+            write_jsonl(path, have[r])
+
+        def keep(done, paths=paths):
+            append_jsonl_many({paths[i]: [lg for j, lg in done if j == i] for i in {j for j, _ in done}})
+
         t0 = time.perf_counter()
         logs_r, stats_r = online.evaluate_rows(row_env, group_agents, st.comp, st.ecfg, ticks=st.ticks,
-                                               batch=st.batch, families=families, keep_runs=bool(want))
+                                               batch=st.batch, families=families, keep_runs=bool(want),
+                                               skip=[{(lg.family, lg.spec.episode) for lg in have[r]}
+                                                     for r in group], on_batch=keep)
         wall = time.perf_counter() - t0
-        for r, logs, stats in zip(group, logs_r, stats_r):
-            write_jsonl(out / "logs" / f"{slug(r)}.jsonl", logs)
-            extra[r] = {"episodes": stats["episodes"], "episodes_per_s": stats["episodes_per_s"],
+        order = {(f, i): k for k, (f, i) in enumerate((f, i) for f in families for i in range(E))}
+        for r, path, logs, stats in zip(group, paths, logs_r, stats_r):
+            logs = sorted(have[r] + logs, key=lambda lg: order[(lg.family, lg.spec.episode)])
+            write_jsonl(path, logs)          # in plan order, as a run without a resume writes it
+            extra[r] = {"episodes": len(logs), "episodes_per_s": stats["episodes_per_s"],
+                        **({"resumed_with": len(have[r])} if have[r] else {}),
                         "wall_s": wall, "nan_resets": stats["nan_resets"],
                         "contact_full_ticks": stats["contact_full_ticks"], "device": str(jax.devices()[0]),
                         "rollout_rows": len(group),

@@ -49,11 +49,64 @@ def test_table2_resume_reads_complete_rows_back_instead_of_running_them(tmp_path
     text = path.read_text()
     row = next(line for line in text.splitlines() if line.startswith("| Oracle / Human |"))
     assert row.rstrip().endswith("| 100.0 |") and "read_back" in text          # EAS 100, from the logs
-    with pytest.warns(RuntimeWarning, match="holds other episodes"):
-        assert suites.reusable_logs(tmp_path, suites.baselines.ORACLE, ("A",), 3, 1000) is None
+    assert suites.reusable_logs(tmp_path, suites.baselines.ORACLE, ("A",), 3, 1000) is None   # one missing
     with pytest.warns(RuntimeWarning, match="holds other episodes"):
         assert suites.reusable_logs(tmp_path, suites.baselines.ORACLE, ("A",), 2, 1300) is None
     assert suites.reusable_logs(tmp_path, "ARMS", ("A",), 2, 1000) is None          # no file: the row runs
+
+
+def test_an_interrupted_row_resumes_with_the_episodes_it_kept(tmp_path, monkeypatch):
+    """Each batch's logs reach the row's file before the next batch runs; a run killed after its first
+    batch (and a torn line appended after it) resumes running only the missing episodes, and ends with
+    the file an uninterrupted run writes. The rollout is a stand-in giving each (family, episode) its
+    own hand-built log, so only the suite's bookkeeping is under test."""
+    from eval import online
+    from eval.rollout_log import ForegroundTask
+    from rollout_scenes import BOX, LEFT, Scene
+
+    fg = ForegroundTask(((1, BOX),), 0)
+
+    def episode_log(fam, i):   # served or not by the parity of the index: the logs differ per episode
+        sc = Scene(1000).move_arm(LEFT, 40, 160)
+        return (sc.stow(LEFT, 1, 50, 150, BOX, 152) if i % 2 == 0 else sc).log(fam, foreground=fg, episode=i)
+
+    ran, kill = [], {"after": None}
+
+    def fake(env, agents, comp, cfg, *, ticks, batch, families, keep_runs, skip, on_batch):
+        plan = [(f, i) for f in families for i in range(cfg.episodes_per_family) if (f, i) not in skip[0]]
+        logs = []
+        for b0 in range(0, len(plan), batch):
+            part = [episode_log(f, i) for f, i in plan[b0:b0 + batch]]
+            ran.extend((f, i) for f, i in plan[b0:b0 + batch])
+            logs += part
+            on_batch([(0, lg) for lg in part])
+            if kill["after"] is not None and len(ran) >= kill["after"]:
+                raise KeyboardInterrupt
+        return [logs], [{"episodes": len(logs), "episodes_per_s": 1.0, "nan_resets": 0, "contact_full_ticks": 0}]
+
+    monkeypatch.setattr(online, "evaluate_rows", fake)
+    cfg = config_lib.override(config_lib.preset("tiny"), {"stream.skill_ticks": "200"})
+    st = suites._setup(cfg, None, 3, (suites.baselines.ORACLE,), None, 2, 1000, ("A", "C"))
+    path = tmp_path / "whole" / "logs" / "oracle_human.jsonl"
+    suites._evaluate_rows(st, tmp_path / "whole", ("A", "C"), None)
+    whole = path.read_text()
+    assert len(whole.splitlines()) == 6 and ran == [("A", 0), ("A", 1), ("A", 2), ("C", 0), ("C", 1), ("C", 2)]
+
+    ran.clear()
+    kill["after"] = 2
+    with pytest.raises(KeyboardInterrupt):
+        suites._evaluate_rows(st, tmp_path / "cut", ("A", "C"), None)
+    cut = tmp_path / "cut" / "logs" / "oracle_human.jsonl"
+    assert cut.read_text() == "".join(whole.splitlines(keepends=True)[:2])     # the first batch was kept
+    with open(cut, "a") as f:
+        f.write(whole.splitlines()[2][:500])                                     # a torn append
+    ran.clear()
+    kill["after"] = None
+    with pytest.warns(RuntimeWarning, match="torn last line"):
+        _, extra, _, _ = suites._evaluate_rows(st, tmp_path / "cut", ("A", "C"), None, resume=True)
+    assert ran == [("A", 2), ("C", 0), ("C", 1), ("C", 2)]
+    assert extra[suites.baselines.ORACLE]["resumed_with"] == 2 and extra[suites.baselines.ORACLE]["episodes"] == 6
+    assert cut.read_text() == whole
 
 
 @pytest.mark.slow   # about 2 min cold; the parts are checked fast in test_policy / test_baselines
@@ -89,6 +142,12 @@ def test_switchable_rows_as_one_rollout_equal_the_rows_run_alone(tmp_path):
     assert ex2[B.ARMS].get("read_back") and not ex2[fixed].get("read_back") and ex2[fixed]["rollout_rows"] == 1
     name = f"{suites.slug(fixed)}.jsonl"
     assert (tmp_path / "group" / "logs" / name).read_text() == (tmp_path / "seq" / "logs" / name).read_text()
+    # resume with one episode of a row kept: only the other runs, and the file is the whole run's again
+    path = tmp_path / "group" / "logs" / name
+    path.write_text(path.read_text().splitlines(keepends=True)[0])
+    _, ex3, _, _ = suites._evaluate_rows(group, tmp_path / "group", ("B",), None, resume=True)
+    assert ex3[fixed]["resumed_with"] == 1 and ex3[fixed]["episodes"] == 2
+    assert path.read_text() == (tmp_path / "seq" / "logs" / name).read_text()
 
 
 def test_probe_rows_are_checked_before_anything_runs():

@@ -28,9 +28,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--probe-rows", nargs="*", default=None, help="table2: learned rows whose Probe readouts "
                    "(the oracle acts, the row's policy perceives) go beside the Online table (default: ARMS and "
                    "Recognition→Controller where run; no names: none)")
-    p.add_argument("--resume", action="store_true", help="table2: rows whose logs in --out already hold exactly "
-                   "the planned episodes are read back, not rerun (continue an interrupted suite, or rebuild "
-                   "the report)")
+    p.add_argument("--resume", action="store_true", help="table2: keep the planned episodes each row's log in "
+                   "--out already holds: complete rows are read back, not rerun, and a row cut short runs only "
+                   "its missing episodes (every batch's logs are written as it finishes), so an interrupted "
+                   "suite continues where it stopped; also rebuilds the report")
     p.add_argument("--out", default="arms_out/eval", help="output directory")
 
 
