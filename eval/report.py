@@ -188,8 +188,8 @@ def write_report(out_dir: str | Path, results: Mapping[str, dict], probe: Option
     pairs = paired_table(results, PAIRED_REF)
     if pairs:
         parts += [f"\n## {PAIRED_REF} against each row, episode by episode\n",
-                  f"Every row ran the same seeded episodes, so a difference is judged on the episodes "
-                  f"where exactly one of the two succeeded (eval.paired).\n\n", pairs]
+                  "Every row ran the same seeded episodes, so a difference is judged on the episodes "
+                  "where exactly one of the two succeeded (eval.paired).\n\n", pairs]
     for m in METRICS:
         if m != "EAS":
             parts += [f"\n## {m} per family\n", family_table(results, m)]
