@@ -1,8 +1,10 @@
 """The rows of Table 2: baselines, ARMS, its ablations and the Oracle, as `eval.online.Agent`s.
 
 Every learned row is the ARMS policy (arms_jax.policy) with the same backbone
-and checkpoint, changed only through `PolicyConfig` (so all rows share data
-and training budget), except Recognition→Controller, which wraps it:
+and, by default, the same checkpoint, changed only through `PolicyConfig` (so all
+rows share data and training budget), except Recognition→Controller, which wraps
+it. A row can also have a model of its own, trained as the row (`arms train --row`
+trains with `row_config(row, ...)`; `arms eval --row-ckpt ROW=RUN` reads it):
 
 | row | PolicyConfig / wrapper |
 |---|---|
@@ -78,6 +80,23 @@ ALL_ROWS = TABLE2_ROWS + DIAGNOSTIC_ROWS
 # readouts kept per tick for the Probe protocol and the videos
 POLICY_RECORD = ("gate_on", "primitive", "collision", "recall_uid", "arm_open", "backbone_called",
                  "memory_valid")
+
+
+# rows that can have a model of their own (`arms train --row`): every learned row of the table
+TRAINABLE_ROWS = tuple(r for r in TABLE2_ROWS if r != ORACLE)
+
+
+def check_trainable(row: str, what: str) -> None:
+    """A clear error unless `row` is a learned row of Table 2 (`what` names the flag)."""
+    if row not in TRAINABLE_ROWS:
+        raise ConfigError(f"{what}: expected a learned row of Table 2 ({', '.join(TRAINABLE_ROWS)}), got {row!r}"
+                          + did_you_mean(row, TRAINABLE_ROWS))
+
+
+def trained_as(row: str, policy_cfg: PolicyConfig) -> bool:
+    """Whether a run with `policy_cfg` was trained as `row` (the row's changes are already in it), rather
+    than being ARMS weights the row switches at evaluation time."""
+    return row_config(row, policy_cfg) == policy_cfg
 
 
 def row_config(row: str, base: PolicyConfig) -> PolicyConfig:

@@ -90,13 +90,15 @@ class _Setup(NamedTuple):
     batch: int
     params: dict                # {"params": the checkpoint's policy params} once read (`_params`)
     notes: list
+    row_ckpts: dict = {}        # {row: its own training run} (`arms eval --row-ckpt`), else the main one
 
 
 def _setup(cfg, ckpt, episodes, rows, instructions, batch, ticks, families, skill_ticks=None,
-           load_params: bool = True) -> _Setup:
+           load_params: bool = True, row_ckpts: Optional[dict] = None) -> _Setup:
     """Rows (checked), envs, composer and the checkpoint's params of run config `cfg`, shared by every suite.
 
-    load_params False: the checkpoint is not read (every learned row is read back from its logs)."""
+    load_params False: the checkpoint is not read (every learned row is read back from its logs).
+    row_ckpts: {row: RUN} for rows with a model of their own (`arms train --row`)."""
     from sim_mjx.env import DualArmEnv
 
     ecfg = cfg.eval if episodes is None else dataclasses.replace(cfg.eval, episodes_per_family=episodes)
@@ -105,8 +107,15 @@ def _setup(cfg, ckpt, episodes, rows, instructions, batch, ticks, families, skil
         if r not in baselines.ALL_ROWS:
             raise ConfigError(f"--rows: expected names from {', '.join(baselines.ALL_ROWS)}, got {r!r}"
                               + did_you_mean(r, baselines.ALL_ROWS))
+    row_ckpts = dict(row_ckpts or {})
+    for r, run in row_ckpts.items():
+        baselines.check_trainable(r, "--row-ckpt")
+        if r not in rows:
+            raise ConfigError(f"--row-ckpt: row {r!r} has a checkpoint but is not among the rows run "
+                              f"({', '.join(rows)})")
+        _run_config(run)                                # a clear error now for a run without config.json
     learned = [r for r in rows if r != baselines.ORACLE]
-    trained = [r for r in learned if r not in baselines.DIAGNOSTIC_ROWS]
+    trained = [r for r in learned if r not in baselines.DIAGNOSTIC_ROWS and r not in row_ckpts]
     if trained and ckpt is None:
         raise ConfigError(f"--ckpt: rows {', '.join(trained)} need a trained run; only the Oracle and "
                           f"{', '.join(baselines.DIAGNOSTIC_ROWS)} run without one")
@@ -118,9 +127,12 @@ def _setup(cfg, ckpt, episodes, rows, instructions, batch, ticks, families, skil
     T = ticks or cfg.stream.ticks
     comp = online.composer_for(env, T, ecfg.split, instructions, skill_ticks or cfg.stream.skill_ticks)
     B = batch or min(sim.num_envs, ecfg.episodes_per_family * len(families))
-    st = _Setup(ckpt, cfg, ecfg, rows, env, oracle_env, comp, T, B, {}, [])
+    st = _Setup(ckpt, cfg, ecfg, rows, env, oracle_env, comp, T, B, {}, [], row_ckpts)
     if learned and load_params:
-        _params(st)
+        if any(r not in row_ckpts for r in learned):
+            _params(st)
+        for r in row_ckpts:
+            _row_model(st, r)
     return st
 
 
@@ -141,10 +153,31 @@ def _params(st: _Setup):
     return st.params["params"]
 
 
+def _row_model(st: _Setup, row: str):
+    """(policy config, model config, params) of a row with its own run (`row_ckpts`), read on first use."""
+    key = ("row", row)
+    if key not in st.params:
+        from arms_jax.policy import Policy
+        run = st.row_ckpts[row]
+        rcfg = _run_config(run)
+        policy = Policy(baselines.row_config(row, rcfg.policy), rcfg.model, st.env.scene.num_slots, st.env.scene)
+        params, notes = load_policy_params(run, policy)
+        how = ("trained as the row" if baselines.trained_as(row, rcfg.policy)
+               else "another run's weights with the row's switches")
+        st.notes.append(f"{row}: its own run {run}, {how}; " + "; ".join(notes))
+        st.params[key] = (rcfg.policy, rcfg.model, params)
+    return st.params[key]
+
+
 def _agent(st: _Setup, row: str, instructions: Optional[str]):
     cfg = st.cfg
-    params = None if row == baselines.ORACLE else _params(st)
-    return baselines.make_agent(row, _policy_cls(row), cfg.policy, cfg.model, params, st.env.scene,
+    if row == baselines.ORACLE:
+        base, model, params = cfg.policy, cfg.model, None
+    elif row in st.row_ckpts:
+        base, model, params = _row_model(st, row)
+    else:
+        base, model, params = cfg.policy, cfg.model, _params(st)
+    return baselines.make_agent(row, _policy_cls(row), base, model, params, st.env.scene,
                                 st.ecfg.split, instructions)
 
 
@@ -282,12 +315,13 @@ class RowResults(NamedTuple):
 def evaluate_rows(out_dir: str | Path, *, ckpt: Optional[str] = None, episodes: Optional[int] = None,
                   rows: Optional[Sequence[str]] = None, instructions: Optional[str] = None,
                   batch: Optional[int] = None, ticks: Optional[int] = None,
-                  families: Sequence[str] = ("A", "B", "C", "D"), cli_cfg=None, resume: bool = False) -> RowResults:
+                  families: Sequence[str] = ("A", "B", "C", "D"), cli_cfg=None, resume: bool = False,
+                  row_ckpts: Optional[dict] = None) -> RowResults:
     """The rows' Online evaluation (logs under out_dir/logs) without the report: independent rows
     can run apart (the demo runs the Oracle row while it trains) and `write_table2` joins them.
     resume: rows whose logs are complete are read back (`_evaluate_rows`)."""
     st = _setup(_run_config(ckpt, cli_cfg), ckpt, episodes, rows, instructions, batch, ticks, families,
-                load_params=not resume)
+                load_params=not resume, row_ckpts=row_ckpts)
     results, extra, failures, _ = _evaluate_rows(st, Path(out_dir), families, instructions, resume=resume)
     return RowResults(st, results, extra, failures)
 
@@ -328,8 +362,9 @@ def probe_rows(st: _Setup, out: Path, rows: Sequence[str], families: Sequence[st
             if all(old.get(k) == v for k, v in want.items()):
                 scores[r] = old
                 continue
-        policy = Policy(baselines.row_config(r, st.cfg.policy), st.cfg.model, st.env.scene.num_slots, st.env.scene)
-        got = probe.run_probe(st.env, policy, _params(st), st.comp, st.ecfg, ticks=st.ticks, batch=st.batch,
+        base, model, params = _row_model(st, r) if r in st.row_ckpts else (st.cfg.policy, st.cfg.model, _params(st))
+        policy = Policy(baselines.row_config(r, base), model, st.env.scene.num_slots, st.env.scene)
+        got = probe.run_probe(st.env, policy, params, st.comp, st.ecfg, ticks=st.ticks, batch=st.batch,
                               families=tuple(families), instructions_path=instructions)
         scores[r] = {**got, **want}
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -360,15 +395,15 @@ def run_table2(out_dir: str | Path, *, ckpt: Optional[str] = None, episodes: Opt
                rows: Optional[Sequence[str]] = None, instructions: Optional[str] = None,
                batch: Optional[int] = None, ticks: Optional[int] = None, families: Sequence[str] = ("A", "B", "C", "D"),
                video: bool = True, cli_cfg=None, resume: bool = False,
-               probe: Optional[Sequence[str]] = None) -> Path:
+               probe: Optional[Sequence[str]] = None, row_ckpts: Optional[dict] = None) -> Path:
     """Evaluate every requested row of Table 2 and write the report into `out_dir`; returns report.md.
     resume: rows already complete in out_dir/logs are read back instead of rerun. probe: the rows
     whose Probe readouts the report sets beside their Online scores (default `default_probe_rows`;
-    () for none)."""
+    () for none). row_ckpts: {row: RUN} for rows with a model of their own (`arms train --row`)."""
     if probe:
         check_probe_rows(probe)                         # before the rollouts, not after them
     part = evaluate_rows(out_dir, ckpt=ckpt, episodes=episodes, rows=rows, instructions=instructions, batch=batch,
-                         ticks=ticks, families=families, cli_cfg=cli_cfg, resume=resume)
+                         ticks=ticks, families=families, cli_cfg=cli_cfg, resume=resume, row_ckpts=row_ckpts)
     which = default_probe_rows(part.setup.rows) if probe is None else tuple(probe)
     scores = probe_rows(part.setup, Path(out_dir), which, families, instructions, resume) if which else None
     return write_table2(out_dir, [part], ckpt=ckpt, instructions=instructions, families=families, video=video,

@@ -179,3 +179,80 @@ def test_table2_sets_the_probe_beside_the_online_rows(tmp_path, monkeypatch):
     part = suites.RowResults(st._replace(rows=(B.ORACLE_DECISIONS,)), results, extra, failures)
     text = suites.write_table2(tmp_path, [part], families=("B",), video=False, probe=got).read_text()
     assert "## Probe vs Online" in text and "| ARMS |" in text.split("## Probe vs Online")[1]
+
+
+def _fake_run(path, cfg, seed):
+    """A training run directory holding freshly initialised policy params (config.json + one checkpoint)."""
+    import jax
+
+    from arms_jax import checkpoint
+    from arms_jax.policy import Policy
+    from sim_mjx.scene import build_scene
+
+    scene = build_scene(config_lib.override(cfg, {"sim.num_slots": "8"}).sim)
+    params = Policy(cfg.policy, cfg.model, scene.num_slots, scene).init_params(jax.random.PRNGKey(seed))
+    config_lib.save(cfg, path / "config.json")
+    checkpoint.save(path / "checkpoints", 7, {"state": {"params": params}}, config=config_lib.to_dict(cfg))
+    return params
+
+
+def test_a_row_with_its_own_run_reads_its_weights_and_runs_apart(tmp_path):
+    """`--row-ckpt MemoryVLA=RUN2` (a run trained as the row, `arms train --row MemoryVLA`): that row's
+    agent holds RUN2's weights and the row's config, the other rows the main run's; it no longer shares
+    the switchable rows' rollout. Bad names fail before anything is built."""
+    import dataclasses
+
+    import numpy as np
+
+    from eval import baselines as B
+    from eval import online
+
+    base = config_lib.override(config_lib.preset("tiny"), {"stream.skill_ticks": "6"})
+    mem_cfg = dataclasses.replace(base, policy=B.row_config("MemoryVLA", base.policy))
+    assert B.trained_as("MemoryVLA", mem_cfg.policy) and not B.trained_as("MemoryVLA", base.policy)
+    main = _fake_run(tmp_path / "main", base, 0)
+    own = _fake_run(tmp_path / "mem", mem_cfg, 1)
+    rows = (B.ARMS, "w/o memory module", "MemoryVLA")
+    st = suites._setup(base, str(tmp_path / "main"), 1, rows, None, 2, 30, ("B",),
+                       row_ckpts={"MemoryVLA": str(tmp_path / "mem")})
+    agents = [suites._agent(st, r, None) for r in rows]
+    def same(a, b):    # every model weight equal
+        la, lb = jax_leaves(a.get("policy", a)["model"]), jax_leaves(b.get("policy", b)["model"])
+        return len(la) == len(lb) and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
+    assert same(agents[0].params, main) and same(agents[1].params, main) and same(agents[2].params, own)
+    assert not same(main, own)
+    assert online.group_agents(agents) == [[0, 1], [2]]
+    assert any("MemoryVLA: its own run" in n and "trained as the row" in n for n in st.notes)
+    with pytest.raises(ConfigError, match="--row-ckpt: expected a learned row.*did you mean 'MemoryVLA'"):
+        suites._setup(base, str(tmp_path / "main"), 1, rows, None, 2, 30, ("B",), row_ckpts={"MemoryVL": "x"})
+    with pytest.raises(ConfigError, match="not among the rows run"):
+        suites._setup(base, str(tmp_path / "main"), 1, rows[:2], None, 2, 30, ("B",), row_ckpts={"MemoryVLA": "x"})
+    with pytest.raises(suites.CheckpointError, match="config.json"):
+        suites._setup(base, str(tmp_path / "main"), 1, rows, None, 2, 30, ("B",),
+                      row_ckpts={"MemoryVLA": str(tmp_path / "nothing")})
+
+
+def jax_leaves(tree):
+    import jax
+    return jax.tree.leaves(tree)
+
+
+def test_train_row_flag_sets_the_rows_policy_config(monkeypatch, tmp_path):
+    """`arms train --row MemoryVLA` trains with the row's PolicyConfig; the Oracle cannot be trained."""
+    from arms_jax.cli import main as arms_main
+    from eval import baselines as B
+    from train import loop
+
+    seen = {}
+
+    def fake_train(cfg, data, out, **kw):
+        seen["policy"] = cfg.policy
+        raise SystemExit(0)
+
+    monkeypatch.setattr(loop, "train", fake_train)
+    with pytest.raises(SystemExit):
+        arms_main(["train", "--preset", "tiny", "--source", "live", "--out", str(tmp_path / "r"), "--row", "MemoryVLA"])
+    assert seen["policy"] == B.row_config("MemoryVLA", config_lib.preset("tiny").policy)
+    assert seen["policy"].memory_mode == "no_agent_tags" and seen["policy"].hard_interrupt
+    assert arms_main(["train", "--preset", "tiny", "--source", "live", "--out", str(tmp_path / "r"),
+                      "--row", "Oracle / Human"]) != 0

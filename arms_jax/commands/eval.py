@@ -32,6 +32,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "--out already holds: complete rows are read back, not rerun, and a row cut short runs only "
                    "its missing episodes (every batch's logs are written as it finishes), so an interrupted "
                    "suite continues where it stopped; also rebuilds the report")
+    p.add_argument("--row-ckpt", action="append", default=[], metavar="NAME=RUN",
+                   help="table2: row NAME uses its own training run (e.g. from arms train --row NAME) instead "
+                        "of --ckpt's weights with the row's switches; repeat for several rows")
     p.add_argument("--out", default="arms_out/eval", help="output directory")
 
 
@@ -54,6 +57,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--episodes: expected an int >= 1, got {args.episodes}")
     if args.instructions is not None and not os.path.exists(args.instructions):
         raise ConfigError(f"--instructions: file {args.instructions} not found")
+    if args.suite == "long" and args.row_ckpt:
+        raise ConfigError("--row-ckpt: rows with their own runs are evaluated by --suite table2 only")
     if args.suite == "long":
         if not args.minutes > 0:
             raise ConfigError(f"--minutes: expected a number > 0, got {args.minutes}")
@@ -62,9 +67,18 @@ def run(args: argparse.Namespace) -> int:
                                ticks=args.ticks, families=tuple(args.families), cli_cfg=getattr(args, "cfg", None))
         print(f"report: {path}")
         return 0
+    row_ckpts = {}
+    for item in args.row_ckpt:
+        name, sep, run_dir = item.partition("=")
+        if not sep or not name or not run_dir:
+            raise ConfigError(f"--row-ckpt: expected NAME=RUN, got {item!r}")
+        if name in row_ckpts:
+            raise ConfigError(f"--row-ckpt: row {name!r} given twice")
+        row_ckpts[name] = run_dir
     path = suites.run_table2(args.out, ckpt=args.ckpt, episodes=args.episodes, rows=args.rows,
                              instructions=args.instructions, batch=args.batch, ticks=args.ticks,
                              families=tuple(args.families), video=not args.no_video,
-                             cli_cfg=getattr(args, "cfg", None), resume=args.resume, probe=args.probe_rows)
+                             cli_cfg=getattr(args, "cfg", None), resume=args.resume, probe=args.probe_rows,
+                             row_ckpts=row_ckpts)
     print(f"report: {path}")
     return 0

@@ -27,6 +27,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="stop (with a checkpoint) at the first step that ends after SECONDS of wall time; "
                         "continue later with --resume (training in segments of bounded length)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--row", default=None, metavar="NAME",
+                   help="train a Table 2 row's own model: the row's PolicyConfig (eval.baselines.row_config, "
+                        "e.g. MemoryVLA: untagged 16-entry memory, hard interrupt, no embodied state) replaces "
+                        "the policy section, same data and budget as ARMS; evaluate it with "
+                        "arms eval --row-ckpt NAME=RUN")
 
 
 def make_source(cfg, source: str, data: str | None, run_dir: str, progress):
@@ -60,6 +65,12 @@ def run(args: argparse.Namespace) -> int:
     from train import loop
 
     cfg = args.cfg
+    if args.row is not None:
+        import dataclasses
+
+        from eval import baselines
+        baselines.check_trainable(args.row, "--row")
+        cfg = dataclasses.replace(cfg, policy=baselines.row_config(args.row, cfg.policy))
     if args.steps is not None:
         cfg = config.override(cfg, {"train.steps": args.steps})
     if args.dagger is not None:
