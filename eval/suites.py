@@ -267,8 +267,11 @@ def _evaluate_rows(st: _Setup, out: Path, families: Sequence[str], instructions:
             append_jsonl_many({paths[i]: [lg for j, lg in done if j == i] for i in {j for j, _ in done}})
 
         t0 = time.perf_counter()
+        # a group smaller than --batch (e.g. a row with its own weights, alone) is not padded up to it;
+        # the size counts the whole plan, so a resumed group keeps the batch of its first run
+        batch = min(st.batch, len(group) * E * len(families))
         logs_r, stats_r = online.evaluate_rows(row_env, group_agents, st.comp, st.ecfg, ticks=st.ticks,
-                                               batch=st.batch, families=families, keep_runs=bool(want),
+                                               batch=batch, families=families, keep_runs=bool(want),
                                                skip=[{(lg.family, lg.spec.episode) for lg in have[r]}
                                                      for r in group], on_batch=keep)
         wall = time.perf_counter() - t0
@@ -276,7 +279,7 @@ def _evaluate_rows(st: _Setup, out: Path, families: Sequence[str], instructions:
         for r, path, logs, stats in zip(group, paths, logs_r, stats_r):
             logs = sorted(have[r] + logs, key=lambda lg: order[(lg.family, lg.spec.episode)])
             write_jsonl(path, logs)          # in plan order, as a run without a resume writes it
-            extra[r] = {"episodes": len(logs), "episodes_per_s": stats["episodes_per_s"],
+            extra[r] = {"episodes": len(logs), "batch": batch, "episodes_per_s": stats["episodes_per_s"],
                         **({"resumed_with": len(have[r])} if have[r] else {}),
                         "wall_s": wall, "nan_resets": stats["nan_resets"],
                         "contact_full_ticks": stats["contact_full_ticks"], "device": str(jax.devices()[0]),
