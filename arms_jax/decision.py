@@ -12,7 +12,8 @@ Params (nested dict, float32; W = model width, hw = head width, R = receptacles)
     obj_embed [W], recall_flag [W]
     slot_norm LayerNorm(W), slot Dense W -> 2 (per-arm score of each object token)
     none Dense W -> 2 (per-arm "no target" score from the pooled prefix)
-    dest {"norm" LayerNorm(W), "fc1" Dense W -> hw, "fc2" Dense hw -> 2R}
+    dest {"norm" LayerNorm(W), "fc1" Dense W -> hw, "fc2" Dense hw -> 2R} (arm a reads row a of its
+        own input: the pooled prefix plus the output of the object token it targets)
 
 Single-sample functions; vmap for a batch.
 """
@@ -75,12 +76,15 @@ def object_tokens(params: L.Params, vis: jax.Array, seg: jax.Array, slot_uid: ja
 
 
 def decision_logits(params: L.Params, prefix_out: jax.Array, prefix_mask: jax.Array, obj_start: int,
-                    obj_mask: jax.Array) -> dict[str, jax.Array]:
+                    obj_mask: jax.Array, target: jax.Array | None = None) -> dict[str, jax.Array]:
     """Per-arm target pointer and destination from the backbone's prefix outputs.
 
     prefix_out [Tp, W], prefix_mask [Tp]; the S object tokens sit at [obj_start, obj_start + S)
-    (static), obj_mask bool[S]. Returns {"slot": [2, S+1] logits (index S = no target; absent
-    slots at -1e9), "dest": [2, NUM_DEST]} float32.
+    (static), obj_mask bool[S]. The destination of an arm is read from the pooled prefix plus the
+    output of the object token it targets (a guard's fruit and a foreground cup go to different
+    places, whichever arm takes them): `target` i32[2] slots (-1: none), the label's in training
+    (teacher forcing), default the argmax of the slot logits. Returns {"slot": [2, S+1] logits
+    (index S = no target; absent slots at -1e9), "dest": [2, NUM_DEST]} float32.
     """
     s = obj_mask.shape[0]
     obj = L.layernorm(params["slot_norm"], prefix_out[obj_start:obj_start + s])        # [S, W]
@@ -88,11 +92,16 @@ def decision_logits(params: L.Params, prefix_out: jax.Array, prefix_mask: jax.Ar
     per_slot = jnp.where(obj_mask[None], per_slot, _MASKED)
     pooled = heads.masked_mean(prefix_out, prefix_mask)
     none = L.dense(params["none"], pooled).astype(jnp.float32)                         # [2]
+    slot = jnp.concatenate([per_slot, none[:, None]], axis=1)
+    if target is None:
+        target = slot_of_choice(jnp.argmax(slot, -1), s)
     d = params["dest"]
-    x = L.layernorm(d["norm"], pooled)
-    dest = L.dense(d["fc2"], jax.nn.gelu(L.dense(d["fc1"], x), approximate=True))
-    return {"slot": jnp.concatenate([per_slot, none[:, None]], axis=1),
-            "dest": dest.reshape(heads.NUM_ARMS, NUM_DEST).astype(jnp.float32)}
+    aimed = jnp.where((target >= 0)[:, None], obj[jnp.clip(target, 0, s - 1)], 0.0)     # [2, W]
+    x = L.layernorm(d["norm"], pooled)[None] + aimed.astype(pooled.dtype)              # [2, W]
+    dest = L.dense(d["fc2"], jax.nn.gelu(L.dense(d["fc1"], x), approximate=True))       # [2, 2 * R]
+    dest = dest.reshape(heads.NUM_ARMS, heads.NUM_ARMS, NUM_DEST)[jnp.arange(heads.NUM_ARMS),
+                                                                     jnp.arange(heads.NUM_ARMS)]
+    return {"slot": slot, "dest": dest.astype(jnp.float32)}
 
 
 def slot_of_choice(choice: jax.Array, num_slots: int) -> jax.Array:

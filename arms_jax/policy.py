@@ -347,14 +347,18 @@ class Policy:
         else:
             chunk = jnp.zeros((mc.action_horizon, mc.action_dim), jnp.float32)
         mode_logits = arms_model.mode_logits(mp, prefix_out, ctx.mask)
-        dl = decision.decision_logits(params["decision"], prefix_out, ctx.mask, obj_start, obs.slot_uid >= 0)
+        visible = obs.slot_uid >= 0
+        dl = decision.decision_logits(params["decision"], prefix_out, ctx.mask, obj_start, visible)
         mode = jnp.argmax(mode_logits, -1).astype(jnp.int32)
         slot = decision.slot_of_choice(jnp.argmax(dl["slot"], -1), self.num_slots)
-        dest = jnp.argmax(dl["dest"], -1).astype(jnp.int32)
         t = obs.teacher
         if t is not None:
-            mode, slot, dest = (jnp.where(t.use_decision, a, b) for a, b in ((t.mode, mode), (t.slot, slot),
-                                                                              (t.dest, dest)))
+            mode, slot = (jnp.where(t.use_decision, a, b) for a, b in ((t.mode, mode), (t.slot, slot)))
+            # the destination is read for the target actually taken
+            dl = decision.decision_logits(params["decision"], prefix_out, ctx.mask, obj_start, visible, slot)
+        dest = jnp.argmax(dl["dest"], -1).astype(jnp.int32)
+        if t is not None:
+            dest = jnp.where(t.use_decision, t.dest, dest)
         ps = self._latch(ps, obs, mode, slot, dest, mode_logits, chunk)
         w = p["wake_reasons"]
         only_idle = w["idle"] & ~jnp.any(jnp.stack([v for k, v in w.items() if k != "idle"]))

@@ -51,7 +51,9 @@ def setup(tmp_path_factory):
             x = jnp.where(c.use_embed[:, None], c.embeds.astype(mc.compute_dtype),
                           arms_model.embed_tokens(params["model"], mc, c.tokens))
             out, _ = arms_model.prefix_forward(params["model"], mc, x, c.mask)
-            dl = decision.decision_logits(params["decision"], out, c.mask, obj_start, obs.slot_uid >= 0)
+            target, _ = B.slot_target(s["labels"], obs.slot_uid)     # the pointer teacher-forced, as training
+            dl = decision.decision_logits(params["decision"], out, c.mask, obj_start, obs.slot_uid >= 0,
+                                          decision.slot_of_choice(target, obs.slot_uid.shape[0]))
             return {"gate": p["gate_logit"], "guard": p["guard"], "primitive": p["primitive_logits"],
                     "collision": p["collision_logit"], "mode": arms_model.mode_logits(params["model"], out, c.mask),
                     "slot": dl["slot"], "dest": dl["dest"]}

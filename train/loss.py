@@ -97,8 +97,10 @@ def sample_terms(params: dict, tables: B.Tables, key: jax.Array, s: dict,
     m = lab["arm_mode"]
     out["mode"] = _ce(arms_model.mode_logits(mp, prefix_out, c.mask), m, (m >= 0) & (m < len(heads.ARM_MODES)),
                       valid)
-    dl = decision.decision_logits(params["decision"], prefix_out, c.mask, obj_start, obs.slot_uid >= 0)
     target, w = B.slot_target(lab, obs.slot_uid)
+    # the destination reads the labelled target's object token (teacher forcing of the pointer)
+    dl = decision.decision_logits(params["decision"], prefix_out, c.mask, obj_start, obs.slot_uid >= 0,
+                                  decision.slot_of_choice(target, obs.slot_uid.shape[0]))
     out["slot"] = _ce(dl["slot"], target, w > 0, valid)
     d = lab["arm_dest"]
     out["dest"] = _ce(dl["dest"], d, (d >= 0) & (d < decision.NUM_DEST), valid)
