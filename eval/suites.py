@@ -169,16 +169,29 @@ def _row_model(st: _Setup, row: str):
     return st.params[key]
 
 
+def _row_weights(st: _Setup, row: str):
+    """(base policy config, model config, params) a learned row runs on: its own run's (`row_ckpts`),
+    else the main checkpoint's."""
+    return _row_model(st, row) if row in st.row_ckpts else (st.cfg.policy, st.cfg.model, _params(st))
+
+
 def _agent(st: _Setup, row: str, instructions: Optional[str]):
-    cfg = st.cfg
-    if row == baselines.ORACLE:
-        base, model, params = cfg.policy, cfg.model, None
-    elif row in st.row_ckpts:
-        base, model, params = _row_model(st, row)
-    else:
-        base, model, params = cfg.policy, cfg.model, _params(st)
+    base, model, params = ((st.cfg.policy, st.cfg.model, None) if row == baselines.ORACLE
+                           else _row_weights(st, row))
     return baselines.make_agent(row, _policy_cls(row), base, model, params, st.env.scene,
                                 st.ecfg.split, instructions)
+
+
+def _plan_order(families: Sequence[str], episodes: int) -> dict[tuple[str, int], int]:
+    """(family letter, episode index) -> position in the plan (family-major), as a row's log is written."""
+    return {(f, i): k for k, (f, i) in enumerate((f, i) for f in families for i in range(episodes))}
+
+
+def _read_stats(path: Path, episodes: int) -> dict:
+    """A row's saved run statistics (logs/<row>.stats.json), or just its episode count."""
+    import json
+    stats_path = path.with_suffix(".stats.json")
+    return json.loads(stats_path.read_text()) if stats_path.exists() else {"episodes": episodes}
 
 
 def planned_logs(out: Path, row: str, families: Sequence[str], episodes: int, ticks: int) -> list:
@@ -190,7 +203,7 @@ def planned_logs(out: Path, row: str, families: Sequence[str], episodes: int, ti
     if not path.exists():
         return []
     logs = read_jsonl(path, torn_tail_ok=True)
-    order = {(f, i): k for k, (f, i) in enumerate((f, i) for f in families for i in range(episodes))}
+    order = _plan_order(families, episodes)
     keep = {}
     for log in logs:
         key = (log.family, log.spec.episode)
@@ -207,15 +220,10 @@ def reusable_logs(out: Path, row: str, families: Sequence[str], episodes: int, t
                   ) -> Optional[tuple[list, dict]]:
     """(logs, run statistics) of `row` already in out/logs when they are exactly the planned
     episodes (`planned_logs` holds all of them and nothing else), else None (the row must run)."""
-    import json
-
-    path = out / "logs" / f"{slug(row)}.jsonl"
     logs = planned_logs(out, row, families, episodes, ticks)
     if len(logs) != len(families) * episodes:
         return None
-    stats_path = path.with_suffix(".stats.json")
-    stats = json.loads(stats_path.read_text()) if stats_path.exists() else {"episodes": len(logs)}
-    return logs, stats
+    return logs, _read_stats(out / "logs" / f"{slug(row)}.jsonl", len(logs))
 
 
 def _evaluate_rows(st: _Setup, out: Path, families: Sequence[str], instructions: Optional[str],
@@ -227,9 +235,9 @@ def _evaluate_rows(st: _Setup, out: Path, families: Sequence[str], instructions:
     batch `st.batch` over their (row, family, episode) triples); the Oracle, Recognition→Controller,
     the oracle-decisions row and a row of another memory capacity run apart. Each row's logs equal
     its own run's; its stats' episodes_per_s and wall_s are the shared rollout's (rollout_rows > 1,
-    rollout_group names the rows). resume: a row whose logs already hold exactly the planned
-    episodes is read back, not rerun (`reusable_logs`), so an interrupted suite continues where it
-    stopped. Returns (results, extra run statistics, failures, {row: {record: [E, T] array}} for the
+    rollout_group names the rows). resume: a row keeps the planned episodes its log holds
+    (`planned_logs`): all of them are read back, not rerun; otherwise only the missing ones run, so
+    an interrupted suite continues where it stopped. Returns (results, extra run statistics, failures, {row: {record: [E, T] array}} for the
     per-tick readouts named in `keep_records` that the row's agent records; rows read back keep none).
     """
     import jax
@@ -240,14 +248,14 @@ def _evaluate_rows(st: _Setup, out: Path, families: Sequence[str], instructions:
     todo = []
     E = st.ecfg.episodes_per_family
     for r in st.rows:
-        old = reusable_logs(out, r, families, E, st.ticks) if resume else None
-        if old is not None:
-            row_logs[r], stats = old
-            extra[r] = {**stats, "read_back": True}
+        # a resumed row keeps the planned episodes it has: all of them -> read back, else the others run
+        got = planned_logs(out, r, families, E, st.ticks) if resume else []
+        if got and len(got) == len(families) * E:
+            row_logs[r] = got
+            extra[r] = {**_read_stats(out / "logs" / f"{slug(r)}.jsonl", len(got)), "read_back": True}
         else:
             todo.append(r)
-            # a resumed row keeps the planned episodes it has and runs only the others
-            have[r] = planned_logs(out, r, families, E, st.ticks) if resume else []
+            have[r] = got
     agents = [_agent(st, r, instructions) for r in todo]
     # the Oracle row runs on its own env (no camera): never in a learned row's group
     envs = [st.oracle_env if r == baselines.ORACLE else st.env for r in todo]
@@ -275,7 +283,7 @@ def _evaluate_rows(st: _Setup, out: Path, families: Sequence[str], instructions:
                                                skip=[{(lg.family, lg.spec.episode) for lg in have[r]}
                                                      for r in group], on_batch=keep)
         wall = time.perf_counter() - t0
-        order = {(f, i): k for k, (f, i) in enumerate((f, i) for f in families for i in range(E))}
+        order = _plan_order(families, E)
         for r, path, logs, stats in zip(group, paths, logs_r, stats_r):
             logs = sorted(have[r] + logs, key=lambda lg: order[(lg.family, lg.spec.episode)])
             write_jsonl(path, logs)          # in plan order, as a run without a resume writes it
@@ -365,7 +373,7 @@ def probe_rows(st: _Setup, out: Path, rows: Sequence[str], families: Sequence[st
             if all(old.get(k) == v for k, v in want.items()):
                 scores[r] = old
                 continue
-        base, model, params = _row_model(st, r) if r in st.row_ckpts else (st.cfg.policy, st.cfg.model, _params(st))
+        base, model, params = _row_weights(st, r)
         policy = Policy(baselines.row_config(r, base), model, st.env.scene.num_slots, st.env.scene)
         got = probe.run_probe(st.env, policy, params, st.comp, st.ecfg, ticks=st.ticks, batch=st.batch,
                               families=tuple(families), instructions_path=instructions)
