@@ -93,10 +93,21 @@ def check_trainable(row: str, what: str) -> None:
                           + did_you_mean(row, TRAINABLE_ROWS))
 
 
+# PolicyConfig fields of the control scheme: they act only when the policy runs (training is
+# teacher-forced and never reads them), so rows that differ only in them train the same model
+INFERENCE_ONLY = ("hard_interrupt", "backbone_stride")
+
+
+def training_config(pc: PolicyConfig) -> PolicyConfig:
+    """`pc` as training sees it: the INFERENCE_ONLY fields at their defaults."""
+    default = PolicyConfig()
+    return dataclasses.replace(pc, **{k: getattr(default, k) for k in INFERENCE_ONLY})
+
+
 def trained_as(row: str, policy_cfg: PolicyConfig) -> bool:
-    """Whether a run with `policy_cfg` was trained as `row` (the row's changes are already in it), rather
-    than being ARMS weights the row switches at evaluation time."""
-    return row_config(row, policy_cfg) == policy_cfg
+    """Whether a run with `policy_cfg` was trained as `row` (everything the row changes that training
+    reads is already in it), rather than being ARMS weights the row switches at evaluation time."""
+    return training_config(row_config(row, policy_cfg)) == training_config(policy_cfg)
 
 
 def row_config(row: str, base: PolicyConfig) -> PolicyConfig:

@@ -29,7 +29,7 @@ stays raw, as the policy reads it.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping
+from typing import Any, Mapping, Optional
 
 import jax
 import jax.numpy as jnp
@@ -39,7 +39,7 @@ from arms_jax import context as ctx
 from arms_jax import memory as memory_lib
 from arms_jax import observation
 from arms_jax.plumbing.errors import ConfigError, DataError
-from arms_jax.policy import NUM_INSTR, Policy, PolicyState
+from arms_jax.policy import NUM_INSTR, Policy, PolicyState, Switches
 from models import tokenizer as tok
 from models.config import ModelConfig
 from sim_mjx import objects, oracle
@@ -162,9 +162,11 @@ def _map(table: np.ndarray, ids: jax.Array) -> jax.Array:
     return jnp.where((ids >= 0) & (ids < len(t)), t[jnp.clip(ids, 0, len(t) - 1)], -1)
 
 
-def policy_inputs(tables: Tables, s: dict, key: jax.Array) -> tuple[PolicyState, observation.PolicyObs]:
+def policy_inputs(tables: Tables, s: dict, key: jax.Array, switches: Optional[Switches] = None
+                  ) -> tuple[PolicyState, observation.PolicyObs]:
     """One loader sample -> (PolicyState before the tick, PolicyObs at tick t), teacher-forced as the
-    module docstring says. Fields: rgb / seg are the newest frame."""
+    module docstring says. Fields: rgb / seg are the newest frame. switches: the ablations of the
+    model being trained (default: the tables' policy config's, `Switches.of`)."""
     pol = tables.policy
     lab = s["labels"]
     ids, mask = instruction_tokens(s)
@@ -182,7 +184,7 @@ def policy_inputs(tables: Tables, s: dict, key: jax.Array) -> tuple[PolicyState,
         instr_mask=mask, instr_spoken=spoken, instr_new=new, instr_query=q,
         done_valid=jnp.zeros((2,), bool), done_uid=none2, done_class=none2, done_dest=none2, teacher=teach)
 
-    ps = pol.init_state(key, jnp.zeros((14,), jnp.float32))
+    ps = pol.init_state(key, jnp.zeros((14,), jnp.float32), switches)
     verb = _map(tables.verb_map, s["hist_verb"])
     mem = memory_lib.write_many(ps.memory, verb, s["hist_arm"], s["hist_obj_id"],
                                 _map(tables.class_map, s["hist_obj_class"]), s["hist_tick"],
@@ -196,13 +198,11 @@ def policy_inputs(tables: Tables, s: dict, key: jax.Array) -> tuple[PolicyState,
     return ps, obs
 
 
-def drop_vector(tables: Tables, key: jax.Array, p: float) -> jax.Array:
-    """bool[NUM_SEG]: the policy's fixed ablations, plus each DROPPABLE kind with probability p."""
-    pc = tables.policy.policy_cfg
-    drop = jnp.zeros((ctx.NUM_SEG,), bool)
-    fixed = ctx.policy_ablation(pc.memory_mode, pc.embodied_state)
-    if fixed:
-        drop = drop.at[jnp.array(fixed)].set(True)
+def drop_vector(tables: Tables, key: jax.Array, p: float, switches: Optional[Switches] = None) -> jax.Array:
+    """bool[NUM_SEG]: the fixed ablations of `switches` (default: the tables' policy config's), plus
+    each DROPPABLE kind with probability p."""
+    sw = Switches.of(tables.policy.policy_cfg) if switches is None else switches
+    drop = ctx.policy_ablation(sw.memory_mode, sw.embodied_state)
     if p > 0:
         u = jax.random.uniform(key, (len(DROPPABLE),))
         drop = drop.at[jnp.array(DROPPABLE)].set(drop[jnp.array(DROPPABLE)] | (u < p))
@@ -217,11 +217,11 @@ def ablate(c: ctx.Context, drop: jax.Array) -> ctx.Context:
                        mask=c.mask & ~gone, segment_ids=c.segment_ids, use_embed=c.use_embed & ~gone)
 
 
-def policy_forward(tables: Tables, params: dict, s: dict, key: jax.Array, drop: jax.Array
-                   ) -> tuple[ctx.Context, int, dict, observation.PolicyObs]:
-    """Teacher-forced `perceive` + `context` (with `drop` applied): (context, object-token offset,
-    percept dict, obs)."""
-    ps, obs = policy_inputs(tables, s, key)
+def policy_forward(tables: Tables, params: dict, s: dict, key: jax.Array, drop: jax.Array,
+                   switches: Optional[Switches] = None) -> tuple[ctx.Context, int, dict, observation.PolicyObs]:
+    """Teacher-forced `perceive` + `context` (with `drop` applied) under `switches` (see
+    policy_inputs): (context, object-token offset, percept dict, obs)."""
+    ps, obs = policy_inputs(tables, s, key, switches)
     ps, p = tables.policy.perceive(params, ps, obs)
     c, obj_start = tables.policy.context(params, ps, obs, p)
     return ablate(c, drop), obj_start, p, obs

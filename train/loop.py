@@ -37,6 +37,12 @@ always one taken after the advance) and `checkpoint_tree()` /
 `restore_tree(tree, step)` (its own state, saved in every checkpoint as the
 tree "source").
 
+Several models at once (`variants`): models that differ only in their ablation
+switches (Table 2's baselines, ARMS, its train-time ablations) are trained in
+one vmapped step on the same batches and keys (train/step.py), each into its
+own run directory RUN/<name> with the layout above, so every one of them is an
+ordinary run (`arms eval --ckpt`, `--row-ckpt`, `arms export`, `--resume`).
+
 Non-finite loss: the step is skipped (params unchanged, counted in
 `skipped`); `train.nan_patience` in a row stop the run with a
 NonFiniteLossError naming the steps and the last good checkpoint.
@@ -48,7 +54,7 @@ import json
 import time
 import warnings
 from pathlib import Path
-from typing import Any, Callable, Optional
+from typing import Any, Callable, Mapping, Optional
 
 import jax
 import numpy as np
@@ -90,6 +96,7 @@ class RunResult:
     run_dir: Path
     checkpoint: Optional[Path]
     last_val: Optional[dict]
+    models: tuple = ()          # the variants' names (state has a leading model axis in this order); () for one
 
 
 # ----------------------------------------------------------------------------- pieces
@@ -203,8 +210,11 @@ class McapSource:
 
 
 def validate_params(steps: step_lib.Steps, params: Any, source: Any, cfg: config_lib.RunConfig,
-                    micro_batch: int, norm: dict) -> Optional[dict]:
-    """Mean metrics over up to train.eval_batches batches of the source's validation data (None if none)."""
+                    micro_batch: int, norm: dict, models: int = 0) -> Any:
+    """Mean metrics over up to train.eval_batches batches of the source's validation data (None if none).
+
+    models: M > 0 when `steps` trains M models at once (`params` with a leading model axis): a list
+    of M such dicts."""
     batches = source.val_batches(micro_batch, cfg.train.eval_batches)
     if not batches:
         return None
@@ -213,11 +223,69 @@ def validate_params(steps: step_lib.Steps, params: Any, source: Any, cfg: config
     n = 0.0
     for batch in batches:
         out = jax.device_get(steps.evaluate(params, step_lib.put_batch(batch, steps.mesh), norm, key))
-        n += float(out.pop("samples"))
+        n += np.asarray(out.pop("samples"), np.float64)
         for k, v in out.items():
             sums[k] = sums.get(k, 0.0) + np.asarray(v, np.float64)
+    weights = loss_lib.weights_of(cfg.train)
     # each term pooled over every entry that carries its label (not a mean of batch means)
-    return {k: float(v) for k, v in loss_lib.pooled(sums, loss_lib.weights_of(cfg.train)).items()} if n else None
+    pool = lambda s: {k: float(v) for k, v in loss_lib.pooled(s, weights).items()}  # noqa: E731
+    if not models:
+        return pool(sums) if n else None
+    return [pool({k: v[..., i] for k, v in sums.items()}) for i in range(models)] if np.all(n) else None
+
+
+@dataclasses.dataclass(frozen=True)
+class _Model:
+    """One model of a run: its name ("" for a plain run), config and run directory."""
+    name: str
+    cfg: config_lib.RunConfig
+    run_dir: Path
+
+    @property
+    def ckpt_dir(self) -> Path:
+        return self.run_dir / CKPT_DIR
+
+
+def _models_of(cfg: config_lib.RunConfig, run_dir: Path, variants: Optional[Mapping[str, Any]]) -> list[_Model]:
+    """The models a run trains: `cfg` into run_dir, or one per variant into run_dir/<name>; variants
+    must differ only in the switched policy fields (they share one compiled step)."""
+    if variants is None:
+        return [_Model("", cfg, run_dir)]
+    if not variants:
+        raise ConfigError("variants: expected at least one {name: policy config}")
+    from arms_jax.policy import canonical_config
+    out = []
+    for name, pc in variants.items():
+        if not name or "/" in name or name.startswith("."):
+            raise ConfigError(f"variants: expected a plain folder name, got {name!r}")
+        out.append(_Model(name, dataclasses.replace(cfg, policy=pc), run_dir / name))
+        config_lib.validate(out[-1].cfg)
+    shared = {canonical_config(m.cfg.policy) for m in out}
+    if len(shared) > 1:
+        from arms_jax.policy import SWITCHED
+        raise ConfigError(f"variants: models trained at once may differ only in {', '.join(SWITCHED)}; "
+                          f"{', '.join(m.name for m in out)} differ in more")
+    return out
+
+
+def _check_run_dirs(models: list[_Model], resume: bool) -> Optional[int]:
+    """The step every model's latest checkpoint is at (None for a fresh run); clear errors for a fresh
+    run over checkpoints, a resume without them, models at different steps or a changed config."""
+    have = {m.run_dir: checkpoint.latest(m.ckpt_dir) for m in models}
+    for m in models:
+        if resume and have[m.run_dir] is None:
+            raise CheckpointError(f"{m.ckpt_dir}: --resume given but there is no checkpoint to resume from")
+        if not resume and have[m.run_dir] is not None:
+            raise CheckpointError(f"{m.ckpt_dir}: run already has a checkpoint at step {have[m.run_dir]}; pass "
+                                  f"--resume to continue it or choose another output directory")
+        if resume and (m.run_dir / "config.json").exists():
+            changed = _config_changes(config_lib.load(m.run_dir / "config.json"), m.cfg)
+            if changed:
+                raise ConfigError(f"{m.run_dir}: cannot resume with a different config:\n  " + "\n  ".join(changed))
+    if resume and len(set(have.values())) > 1:
+        raise CheckpointError("--resume: the models' latest checkpoints are at different steps ("
+                              + ", ".join(f"{m.name}: {have[m.run_dir]}" for m in models) + ")")
+    return next(iter(have.values())) if resume else None
 
 
 # ----------------------------------------------------------------------------- the run
@@ -225,7 +293,8 @@ def validate_params(steps: step_lib.Steps, params: Any, source: Any, cfg: config
 def train(cfg: config_lib.RunConfig, data_dir: Optional[str | Path], run_dir: str | Path, *, resume: bool = False,
           stop_at: Optional[int] = None, batch_hook: Optional[Callable[[int, dict], dict]] = None,
           devices: Optional[list] = None, progress: Optional[bool] = None,
-          source: Optional[Callable[[int, int], Any]] = None, time_limit: Optional[float] = None) -> RunResult:
+          source: Optional[Callable[[int, int], Any]] = None, time_limit: Optional[float] = None,
+          variants: Optional[Mapping[str, Any]] = None) -> RunResult:
     """Train `cfg` on the dataset in `data_dir` (or on `source`), writing into `run_dir`.
 
     resume: continue from the latest checkpoint of run_dir (its config must match, except
@@ -236,6 +305,10 @@ def train(cfg: config_lib.RunConfig, data_dir: Optional[str | Path], run_dir: st
     the dataset folder; data_dir is then unused (None). time_limit: seconds of wall time from the
     call; the first step that ends past it becomes the last one (checkpointed and validated as the
     run's end), so a run can be trained in segments of bounded length, each resumed with `resume`.
+    variants: {name: PolicyConfig} to train several models at once on the very same batches and
+    keys (train.step, several models), each a run of its own in run_dir/<name> (config.json with
+    its policy section, metrics.jsonl, checkpoints); they may differ only in the switched fields
+    (arms_jax.policy.SWITCHED). The result's state then has a leading model axis, in that order.
     """
     config_lib.validate(cfg)
     if time_limit is not None and not time_limit > 0:
@@ -244,20 +317,13 @@ def train(cfg: config_lib.RunConfig, data_dir: Optional[str | Path], run_dir: st
     if source is None and data_dir is None:
         raise ConfigError("--data: expected a dataset folder (or a live source: --source live)")
     run_dir = Path(run_dir)
+    models = _models_of(cfg, run_dir, variants)
+    multi = len(models) if variants is not None else 0
+    _check_run_dirs(models, resume)
+    for m in models:
+        m.run_dir.mkdir(parents=True, exist_ok=True)
+        config_lib.save(m.cfg, m.run_dir / "config.json")
     tcfg, mcfg = cfg.train, cfg.model
-    ckpt_dir = run_dir / CKPT_DIR
-    have = checkpoint.latest(ckpt_dir)
-    if resume and have is None:
-        raise CheckpointError(f"{ckpt_dir}: --resume given but there is no checkpoint to resume from")
-    if not resume and have is not None:
-        raise CheckpointError(f"{ckpt_dir}: run already has a checkpoint at step {have}; pass --resume to "
-                              f"continue it or choose another output directory")
-    if resume and (run_dir / "config.json").exists():
-        changed = _config_changes(config_lib.load(run_dir / "config.json"), cfg)
-        if changed:
-            raise ConfigError(f"{run_dir}: cannot resume with a different config:\n  " + "\n  ".join(changed))
-    run_dir.mkdir(parents=True, exist_ok=True)
-    config_lib.save(cfg, run_dir / "config.json")
 
     k_acc = tcfg.grad_accum
     micro_batch = tcfg.batch_size // k_acc
@@ -265,80 +331,112 @@ def train(cfg: config_lib.RunConfig, data_dir: Optional[str | Path], run_dir: st
     mesh_lib.check_batch(micro_batch, mesh, "train.batch_size / train.grad_accum")
     src = (McapSource(data_dir, cfg, micro_batch, tcfg.checkpoint_every * k_acc) if source is None
            else source(micro_batch, tcfg.checkpoint_every * k_acc))
+    if multi and hasattr(src, "advance"):
+        raise ConfigError("variants: a source that follows the policy (DAgger) trains one model at a time")
     spec = src.spec()
     B.check_shapes(spec, mcfg)
-    tables = B.make_tables(src.vocab, cfg.policy, mcfg, B.num_slots_of(spec))
+    switches = None
+    if multi:
+        from arms_jax.policy import Switches, canonical_config
+        # one Policy for all (the switched fields at their defaults), each model's ablations as data
+        tables = B.make_tables(src.vocab, canonical_config(cfg.policy), mcfg, B.num_slots_of(spec))
+        switches = step_lib.stack_states([Switches.of(m.cfg.policy) for m in models])
+    else:
+        tables = B.make_tables(src.vocab, cfg.policy, mcfg, B.num_slots_of(spec))
 
     opt = step_lib.make_optimizer(tcfg)
-    # The policy's params tree, its action quantiles set from the dataset (frozen: train.batch.FROZEN).
-    fresh = lambda st: step_lib.init_state(B.init_params(tables, jax.random.PRNGKey(tcfg.seed), st), opt)  # noqa: E731
+    # The policy's params tree, its action quantiles set from the dataset (frozen: train.batch.FROZEN);
+    # several models start from the same initialisation (each one's own run would).
+    one = lambda st: step_lib.init_state(B.init_params(tables, jax.random.PRNGKey(tcfg.seed), st), opt)  # noqa: E731
+    fresh = (lambda st: step_lib.stack_states([one(st)] * multi)) if multi else one  # noqa: E731
     unit = normalize.NormStats(*(np.full(14, v, np.float32) for v in (0.0, 1.0, -1.0, 1.0)))
     shape = jax.eval_shape(fresh, unit)
     shardings = step_lib.state_shardings(shape, mesh)
-    steps = step_lib.make_steps(mcfg, tcfg, tables, mesh, shape)
+    steps = step_lib.make_steps(mcfg, tcfg, tables, mesh, shape, switches=switches)
     last_ckpt: Optional[Path] = None
     if resume:
-        like = jax.tree.map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), shape, shardings)
+        one_shape = jax.eval_shape(one, unit)
+        like = jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype), one_shape) if multi else \
+            jax.tree.map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), shape, shardings)
         trees = {"state": like}
         if hasattr(src, "checkpoint_tree"):
             trees["source"] = jax.eval_shape(src.checkpoint_tree)
-        ck = checkpoint.restore(ckpt_dir, like=trees, fingerprint=src.fingerprint)
-        state, last_ckpt = ck.trees["state"], ck.path
+        cks = [checkpoint.restore(m.ckpt_dir, like=trees, fingerprint=src.fingerprint) for m in models]
+        ck, last_ckpt = cks[0], cks[0].path
+        state = (jax.device_put(step_lib.stack_states([c.trees["state"] for c in cks]), shardings) if multi
+                 else ck.trees["state"])
         if hasattr(src, "restore_tree"):
             src.restore_tree(ck.trees["source"], ck.step)
         stats = normalize.stats_from_json(ck.norm_stats)
-        _truncate_metrics(run_dir / METRICS, ck.step)
+        for m in models:
+            _truncate_metrics(m.run_dir / METRICS, ck.step)
     else:
         stats = src.stats(cfg.data.norm_reservoir)
         state = jax.jit(fresh, out_shardings=shardings)(stats["action"])
     stats_json = normalize.stats_to_json(stats)
-    atomic_write_json(run_dir / "norm_stats.json", stats_json)
+    for m in models:
+        atomic_write_json(m.run_dir / "norm_stats.json", stats_json)
     norm = step_lib.put_norm(stats, mesh)
 
-    start = int(state.step) // k_acc
+    micro = int(np.asarray(jax.device_get(state.step)).reshape(-1)[0])   # the models step together
+    start = micro // k_acc
     end = tcfg.steps if stop_at is None else min(tcfg.steps, int(stop_at))
-    batches = src.batches(int(state.step))
+    batches = src.batches(micro)
     boundaries = set(getattr(src, "boundaries", ()))
+    model_state = (lambda i: step_lib.unstack_state(state, i)) if multi else (lambda i: state)  # noqa: E731
 
     def save(step: int) -> Path:
-        trees = {"state": state, "rng": jax.random.PRNGKey(tcfg.seed)}
-        if hasattr(src, "checkpoint_tree"):
-            trees["source"] = src.checkpoint_tree()
-        return checkpoint.save(ckpt_dir, step, trees, config=config_lib.to_dict(cfg), norm_stats=stats_json,
-                               fingerprint=src.fingerprint, keep=tcfg.keep_checkpoints)
+        paths = []
+        for i, m in enumerate(models):
+            trees = {"state": model_state(i), "rng": jax.random.PRNGKey(tcfg.seed)}
+            if hasattr(src, "checkpoint_tree"):
+                trees["source"] = src.checkpoint_tree()
+            paths.append(checkpoint.save(m.ckpt_dir, step, trees, config=config_lib.to_dict(m.cfg),
+                                         norm_stats=stats_json, fingerprint=src.fingerprint,
+                                         keep=tcfg.keep_checkpoints))
+        return paths[0]
 
-    log = JsonlWriter(run_dir / METRICS)
-    pbar = bar(total=tcfg.steps, initial=start, desc="train", unit="step",
-               disable=None if progress is None else not progress)
-    window: dict[str, float] = {}
-    n_window, t_window = 0, time.perf_counter()
+    logs = [JsonlWriter(m.run_dir / METRICS) for m in models]
+    pbar = bar(total=tcfg.steps, initial=start, desc="train" if not multi else f"train {multi} models",
+               unit="step", disable=None if progress is None else not progress)
+    windows: list[dict[str, float]] = [{} for _ in models]
+    n_window, t_window = [0] * len(models), time.perf_counter()
     last_val, skipped = None, 0
+    per_model = (lambda m: [{k: v[i] for k, v in m.items()} for i in range(multi)]) if multi \
+        else (lambda m: [m])  # noqa: E731
 
     def absorb(step: int, metrics: Any) -> None:
         """Host side of one finished update (metrics read one step late, so the device stays busy)."""
-        nonlocal n_window, t_window, skipped
-        m = jax.device_get(metrics)
-        skipped = int(m["skipped"])
-        if int(m["bad_streak"]) >= tcfg.nan_patience:
-            first = int(m["bad_since"]) // k_acc + 1
-            where = str(last_ckpt) if last_ckpt else "none (no checkpoint saved yet)"
-            raise NonFiniteLossError(f"loss was NaN/Inf for {tcfg.nan_patience} steps in a row (steps {first}"
-                                     f"..{step}); stopping at step {step}. Last good checkpoint: {where}")
-        for k, v in m.items():
-            if k not in ("finite", "applied", "bad_streak", "bad_since", "skipped") and bool(m["finite"]):
-                window[k] = window.get(k, 0.0) + float(v)
-        n_window += int(bool(m["finite"]))
+        nonlocal t_window, skipped
+        ms = per_model(jax.device_get(metrics))
+        skipped = max(int(m["skipped"]) for m in ms)
+        for mod, m in zip(models, ms):
+            if int(m["bad_streak"]) >= tcfg.nan_patience:
+                first = int(m["bad_since"]) // k_acc + 1
+                where = str(last_ckpt) if last_ckpt else "none (no checkpoint saved yet)"
+                who = f"model {mod.name}: " if multi else ""
+                raise NonFiniteLossError(f"{who}loss was NaN/Inf for {tcfg.nan_patience} steps in a row (steps "
+                                         f"{first}..{step}); stopping at step {step}. Last good checkpoint: {where}")
+        for i, m in enumerate(ms):
+            finite = bool(m["finite"])
+            for k, v in m.items():
+                if k not in ("finite", "applied", "bad_streak", "bad_since", "skipped") and finite:
+                    windows[i][k] = windows[i].get(k, 0.0) + float(v)
+            n_window[i] += int(finite)
         pbar.update(1)
-        if bool(m["finite"]):
-            pbar.set_postfix(loss=f"{float(m['total']):.4f}", refresh=False)
+        if bool(ms[0]["finite"]):
+            pbar.set_postfix(loss=f"{float(ms[0]['total']):.4f}", refresh=False)
         if step % tcfg.log_every == 0 or step == end:
             dt = time.perf_counter() - t_window
-            rec = {k: v / max(n_window, 1) for k, v in window.items()}
-            rec.update(split="train", step=step, skipped=skipped, steps_per_s=tcfg.log_every / max(dt, 1e-9),
-                       samples_per_s=tcfg.log_every * tcfg.batch_size / max(dt, 1e-9))
-            log.write(rec)
-            window.clear()
-            n_window, t_window = 0, time.perf_counter()
+            for i, m in enumerate(ms):
+                rec = {k: v / max(n_window[i], 1) for k, v in windows[i].items()}
+                rec.update(split="train", step=step, skipped=int(m["skipped"]),
+                           steps_per_s=tcfg.log_every / max(dt, 1e-9),
+                           samples_per_s=tcfg.log_every * tcfg.batch_size / max(dt, 1e-9))
+                logs[i].write(rec)
+                windows[i].clear()
+                n_window[i] = 0
+            t_window = time.perf_counter()
 
     pending = None
     try:
@@ -359,15 +457,17 @@ def train(cfg: config_lib.RunConfig, data_dir: Optional[str | Path], run_dir: st
                 pending = None
             if u % tcfg.eval_every == 0 or u == end:
                 val = validate_params(steps, optim.ema_params(state.opt_state, state.params), src, cfg,
-                                      micro_batch, norm)
+                                      micro_batch, norm, models=multi)
                 if val is not None:
-                    last_val = val
-                    log.write(dict(val, split="val", step=u))
+                    vals = val if multi else [val]
+                    last_val = vals[0]
+                    for log, v in zip(logs, vals):
+                        log.write(dict(v, split="val", step=u))
             if u in boundaries and u < tcfg.steps:
                 if pending is not None:
                     absorb(*pending)
                     pending = None
-                src.advance(u, state, log)   # e.g. a DAgger round: roll out the current policy
+                src.advance(u, state, logs[0])   # e.g. a DAgger round: roll out the current policy
                 last_ckpt = save(u)
             elif u % tcfg.checkpoint_every == 0 or u == end:
                 last_ckpt = save(u)
@@ -378,8 +478,9 @@ def train(cfg: config_lib.RunConfig, data_dir: Optional[str | Path], run_dir: st
     finally:
         batches.close()
         pbar.close()
-        log.close()
+        for log in logs:
+            log.close()
     if start >= end and last_ckpt is None:
         warnings.warn(f"{run_dir}: nothing to do (at step {start}, asked for {end})", RuntimeWarning)
     return RunResult(step=max(start, end), state=state, skipped=skipped, run_dir=run_dir,
-                     checkpoint=last_ckpt, last_val=last_val)
+                     checkpoint=last_ckpt, last_val=last_val, models=tuple(m.name for m in models if m.name))

@@ -20,7 +20,7 @@ arm (`labels.arm_mode`, -1 unknown); slot = CE over the policy's S + 1 target
 choices per arm (`labels.arm_slot`, -1 = the "none" choice; a label naming an
 empty slot is skipped); dest = CE over the receptacles per arm, only where the
 arm has a task (`labels.arm_dest` >= 0). The primitive / collision terms are 0
-with `policy.embodied_state = false` (the policy does not run that head).
+with `policy.embodied_state = false` (the policy zeroes that head's outputs).
 
 There is no retrieval term: the policy's memory retrieval is exact
 (arms_jax.memory.retrieve) and nothing learned reads memory at inference.
@@ -39,12 +39,13 @@ Ablations, and where they act:
 """
 from __future__ import annotations
 
-from typing import Any, Mapping
+from typing import Any, Mapping, Optional
 
 import jax
 import jax.numpy as jnp
 
 from arms_jax import decision
+from arms_jax.policy import Switches
 from models import arms_model, heads
 from train import batch as B
 
@@ -63,11 +64,13 @@ def _ce(logits: jax.Array, label: jax.Array, ok: jax.Array, valid: jax.Array) ->
     return (ce * w).sum(), w.sum()
 
 
-def sample_terms(params: dict, tables: B.Tables, key: jax.Array, s: dict,
-                 dropout: float) -> dict[str, tuple[jax.Array, jax.Array]]:
+def sample_terms(params: dict, tables: B.Tables, key: jax.Array, s: dict, dropout: float,
+                 switches: Optional[Switches] = None) -> dict[str, tuple[jax.Array, jax.Array]]:
     """One (normalised) sample -> {term: (summed loss, weight)} (float32 scalars).
 
-    A term's batch value is sum(loss) / sum(weight) over the batch.
+    A term's batch value is sum(loss) / sum(weight) over the batch. switches: the ablations of the
+    model trained (default: the tables' policy config's); data, so models that differ only in them
+    share one program (train.step, several models).
     """
     pol = tables.policy
     mc = pol.model_cfg
@@ -75,7 +78,9 @@ def sample_terms(params: dict, tables: B.Tables, key: jax.Array, s: dict,
     k_flow, k_drop, k_state = jax.random.split(key, 3)
     valid = s["valid"].astype(jnp.float32)
     lab = s["labels"]
-    c, obj_start, p, obs = B.policy_forward(tables, params, s, k_state, B.drop_vector(tables, k_drop, dropout))
+    sw = Switches.of(pol.policy_cfg) if switches is None else switches
+    c, obj_start, p, obs = B.policy_forward(tables, params, s, k_state, B.drop_vector(tables, k_drop, dropout, sw),
+                                            sw)
     x = jnp.where(c.use_embed[:, None], c.embeds.astype(mc.compute_dtype), arms_model.embed_tokens(mp, mc, c.tokens))
 
     H = mc.action_horizon
@@ -87,11 +92,11 @@ def sample_terms(params: dict, tables: B.Tables, key: jax.Array, s: dict,
     w = p["guard"].astype(jnp.float32) * valid
     out["gate"] = ((heads.sigmoid_xent(p["gate_logit"], lab["trigger"].astype(jnp.float32)) * w).sum(), w.sum())
 
-    if pol.policy_cfg.embodied_state:
-        prim = lab["primitive"]
-        out["primitive"] = _ce(p["primitive_logits"], prim, (prim >= 0) & (prim < len(heads.PRIMITIVES)), valid)
-        out["collision"] = (heads.sigmoid_xent(p["collision_logit"], lab["collision"].astype(jnp.float32)) * valid,
-                            valid)
+    # without the embodied-state head the policy zeroes its outputs: no label weighs them
+    es = valid * jnp.asarray(sw.embodied_state, jnp.float32)
+    prim = lab["primitive"]
+    out["primitive"] = _ce(p["primitive_logits"], prim, (prim >= 0) & (prim < len(heads.PRIMITIVES)), es)
+    out["collision"] = (heads.sigmoid_xent(p["collision_logit"], lab["collision"].astype(jnp.float32)) * es, es)
 
     prefix_out = aux["prefix_out"]
     m = lab["arm_mode"]
@@ -109,7 +114,7 @@ def sample_terms(params: dict, tables: B.Tables, key: jax.Array, s: dict,
 
 
 def batch_terms(params: dict, tables: B.Tables, key: jax.Array, batch: dict, norm: Mapping[str, Any],
-                dropout: float) -> dict[str, tuple[jax.Array, jax.Array]]:
+                dropout: float, switches: Optional[Switches] = None) -> dict[str, tuple[jax.Array, jax.Array]]:
     """Batched loader arrays (leading axis B) -> {term: (summed loss [], summed weight [])} over the batch.
 
     `norm`: {"action", ...} NormStats (arrays); one PRNG key per sample is split from `key`.
@@ -117,7 +122,7 @@ def batch_terms(params: dict, tables: B.Tables, key: jax.Array, batch: dict, nor
     """
     params = {k: (jax.lax.stop_gradient(v) if k in B.FROZEN else v) for k, v in params.items()}
     keys = jax.random.split(key, batch["valid"].shape[0])
-    fn = lambda k, s: sample_terms(params, tables, k, B.normalize_sample(s, norm), dropout)  # noqa: E731
+    fn = lambda k, s: sample_terms(params, tables, k, B.normalize_sample(s, norm), dropout, switches)  # noqa: E731
     terms = jax.vmap(fn)(keys, batch)
     return {t: (terms[t][0].sum(), terms[t][1].sum()) for t in TERMS}
 
@@ -130,7 +135,8 @@ def pooled(sums: Mapping[str, tuple[Any, Any]], weights: Mapping[str, float]) ->
 
 
 def batch_loss(params: dict, tables: B.Tables, weights: Mapping[str, float], key: jax.Array,
-               batch: dict, norm: Mapping[str, Any], dropout: float) -> tuple[jax.Array, dict]:
+               batch: dict, norm: Mapping[str, Any], dropout: float,
+               switches: Optional[Switches] = None) -> tuple[jax.Array, dict]:
     """Batched loader arrays (leading axis B) -> (total loss [], metrics {term: mean, "total"}); see batch_terms."""
-    metrics = pooled(batch_terms(params, tables, key, batch, norm, dropout), weights)
+    metrics = pooled(batch_terms(params, tables, key, batch, norm, dropout, switches), weights)
     return metrics["total"], metrics

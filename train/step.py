@@ -16,6 +16,11 @@ device, on 8 forced host devices and on GPUs. The state is donated
 The train step augments the head camera's images when `train.augment` is on
 (train/augment.py, one key per sample from the step's key); `evaluate` never does.
 
+Several models at once (`make_steps(..., switches=<Switches [M]>)`): models that
+differ only in their ablation switches (e.g. Table 2's baselines and ARMS) are
+vmapped over a leading model axis of the state, on the same batch, key and
+augmentation, so "same data, same budget" holds to the sample, in one compile.
+
 A step whose loss or gradient norm is not finite leaves params and optimizer
 state unchanged and counts itself in `skipped`; `bad_streak` counts such steps
 in a row and `bad_since` is the step that began the streak, so the loop can
@@ -24,7 +29,7 @@ stop after `train.nan_patience` of them reading only a few scalars.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -33,6 +38,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from arms_jax.plumbing import mesh as mesh_lib
 from arms_jax.plumbing.errors import ConfigError
+from arms_jax.policy import Switches
 from models.config import ModelConfig
 from train import augment
 from train import batch as B
@@ -121,26 +127,44 @@ def make_optimizer(tcfg: Any) -> optim.Optimizer:
     return optim.make_optimizer(dataclasses.replace(tcfg, frozen=frozen))
 
 
+def stack_states(states: list) -> Any:
+    """Several models' TrainStates (or any same-shaped trees) -> one tree with a leading model axis."""
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *states)
+
+
+def unstack_state(state: Any, i: int) -> Any:
+    """Model `i` of a tree with a leading model axis (`stack_states`)."""
+    return jax.tree.map(lambda x: x[i], state)
+
+
 def make_steps(mcfg: ModelConfig, tcfg: Any, tables: B.Tables, mesh: Mesh, state_shape: TrainState,
-               min_bytes: int = FSDP_MIN_BYTES) -> Steps:
+               min_bytes: int = FSDP_MIN_BYTES, switches: Optional[Switches] = None) -> Steps:
     """Jit the train and eval steps for these configs on `mesh` (state_shape: a TrainState of
-    arrays or ShapeDtypeStructs, for the shardings; its params are the policy's tree)."""
+    arrays or ShapeDtypeStructs, for the shardings; its params are the policy's tree).
+
+    switches: a Switches with a leading model axis [M] to train M models at once, each with its own
+    ablations (memory mode, embodied state): the state (and `evaluate`'s params) then carries that
+    axis on every leaf (`stack_states`), every model gets the same batch, key and augmentation
+    (same data, flow noise and dropout), and every metric is [M]. The models share one program, so
+    they must differ only in the switched fields (`arms_jax.policy.canonical_config`)."""
     if tables.policy.model_cfg != mcfg:
         raise ConfigError("model: the tables' policy was made for another model config")
+    if switches is not None and mesh.shape["fsdp"] > 1:
+        raise ConfigError(f"train.fsdp: expected 1 when several models train at once, got {mesh.shape['fsdp']}")
     opt = make_optimizer(tcfg)
     weights = loss_lib.weights_of(tcfg)
     base_key = jax.random.PRNGKey(tcfg.seed)
     s_shard = state_shardings(state_shape, mesh, min_bytes)
     d_shard, rep = mesh_lib.data_sharding(mesh), mesh_lib.replicated(mesh)
 
-    def train(state: TrainState, batch: dict, norm: dict) -> tuple[TrainState, dict]:
+    def train_one(state: TrainState, batch: dict, norm: dict, sw: Optional[Switches]) -> tuple[TrainState, dict]:
         # The key of micro-step k is a pure function of (seed, k): resuming replays it exactly.
         key = jax.random.fold_in(base_key, state.step)
         # Augmentation draws from its own stream of the step key, so switching it on leaves the
         # flow noise and dropout of every step as they were.
         batch = augment.augment_batch(tcfg, jax.random.fold_in(key, AUGMENT_STREAM), batch)
         grad_fn = jax.value_and_grad(loss_lib.batch_loss, has_aux=True)
-        (loss, metrics), grads = grad_fn(state.params, tables, weights, key, batch, norm, tcfg.context_dropout)
+        (loss, metrics), grads = grad_fn(state.params, tables, weights, key, batch, norm, tcfg.context_dropout, sw)
         params, opt_state, stats = opt.update(grads, state.opt_state, state.params)
         ok = jnp.isfinite(loss) & jnp.isfinite(stats["grad_norm"])
         params, opt_state = _select(ok, (params, opt_state), (state.params, state.opt_state))
@@ -154,9 +178,19 @@ def make_steps(mcfg: ModelConfig, tcfg: Any, tables: B.Tables, mesh: Mesh, state
                        bad_since=new.bad_since)
         return new, metrics
 
-    def evaluate(params: Any, batch: dict, norm: dict, key: jax.Array) -> dict:
-        return loss_lib.batch_terms(params, tables, key, batch, norm, 0.0) | {
+    def evaluate_one(params: Any, batch: dict, norm: dict, key: jax.Array, sw: Optional[Switches]) -> dict:
+        return loss_lib.batch_terms(params, tables, key, batch, norm, 0.0, sw) | {
             "samples": batch["valid"].astype(jnp.float32).sum()}
+
+    if switches is None:
+        train = lambda state, batch, norm: train_one(state, batch, norm, None)  # noqa: E731
+        evaluate = lambda params, batch, norm, key: evaluate_one(params, batch, norm, key, None)  # noqa: E731
+    else:
+        def train(state, batch, norm):
+            return jax.vmap(train_one, in_axes=(0, None, None, 0))(state, batch, norm, switches)
+
+        def evaluate(params, batch, norm, key):
+            return jax.vmap(evaluate_one, in_axes=(0, None, None, None, 0))(params, batch, norm, key, switches)
 
     train_j = jax.jit(train, in_shardings=(s_shard, d_shard, rep), out_shardings=(s_shard, rep),
                       donate_argnums=(0,))

@@ -14,7 +14,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--suite", default="table2", help="evaluation suite: table2, or long (never-reset streams of "
                    "--minutes, retention and memory size over time)")
     p.add_argument("--minutes", type=float, default=10.0, help="stream length of --suite long (default 10)")
-    p.add_argument("--ckpt", default=None, help="training run directory (RUN with config.json and checkpoints/); "
+    p.add_argument("--ckpt", default=None, help="training run directory (RUN with config.json and checkpoints/), "
+                   "or a folder from arms train --rows (each row its own model, ARMS's for the rest); "
                    "without it only the Oracle row runs")
     p.add_argument("--device", choices=("cpu", "gpu"), default=None, help="JAX platform (default: JAX's choice)")
     p.add_argument("--episodes", type=int, default=None, help="episodes per family (default: eval.episodes_per_family)")
@@ -57,25 +58,31 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--episodes: expected an int >= 1, got {args.episodes}")
     if args.instructions is not None and not os.path.exists(args.instructions):
         raise ConfigError(f"--instructions: file {args.instructions} not found")
-    if args.suite == "long" and args.row_ckpt:
-        raise ConfigError("--row-ckpt: rows with their own runs are evaluated by --suite table2 only")
+    row_ckpts, ckpt = {}, args.ckpt
+    if ckpt is not None and os.path.exists(os.path.join(ckpt, "rows.json")):
+        from eval import row_runs
+        ckpt, row_ckpts = row_runs.resolve(ckpt, args.rows)   # a folder from `arms train --rows`
+    if args.suite == "long" and (args.row_ckpt or row_ckpts):
+        raise ConfigError("--row-ckpt: rows with their own runs are evaluated by --suite table2 only "
+                          "(for --suite long pass one run, e.g. --ckpt RUNS/arms)")
     if args.suite == "long":
         if not args.minutes > 0:
             raise ConfigError(f"--minutes: expected a number > 0, got {args.minutes}")
-        path = suites.run_long(args.out, ckpt=args.ckpt, episodes=args.episodes, rows=args.rows,
+        path = suites.run_long(args.out, ckpt=ckpt, episodes=args.episodes, rows=args.rows,
                                instructions=args.instructions, batch=args.batch, minutes=args.minutes,
                                ticks=args.ticks, families=tuple(args.families), cli_cfg=getattr(args, "cfg", None))
         print(f"report: {path}")
         return 0
-    row_ckpts = {}
-    for item in args.row_ckpt:
+    given = set()
+    for item in args.row_ckpt:       # these override a --rows folder's models
         name, sep, run_dir = item.partition("=")
         if not sep or not name or not run_dir:
             raise ConfigError(f"--row-ckpt: expected NAME=RUN, got {item!r}")
-        if name in row_ckpts:
+        if name in given:
             raise ConfigError(f"--row-ckpt: row {name!r} given twice")
+        given.add(name)
         row_ckpts[name] = run_dir
-    path = suites.run_table2(args.out, ckpt=args.ckpt, episodes=args.episodes, rows=args.rows,
+    path = suites.run_table2(args.out, ckpt=ckpt, episodes=args.episodes, rows=args.rows,
                              instructions=args.instructions, batch=args.batch, ticks=args.ticks,
                              families=tuple(args.families), video=not args.no_video,
                              cli_cfg=getattr(args, "cfg", None), resume=args.resume, probe=args.probe_rows,

@@ -32,6 +32,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "e.g. MemoryVLA: untagged 16-entry memory, hard interrupt, no embodied state) replaces "
                         "the policy section, same data and budget as ARMS; evaluate it with "
                         "arms eval --row-ckpt NAME=RUN")
+    p.add_argument("--rows", default=None, metavar="NAMES",
+                   help="train several Table 2 rows' models at once, on the same batches and keys in one "
+                        "vmapped step: 'paper' (the four baselines and ARMS), 'all' (every learned row) or "
+                        "comma-separated row names; rows that train identically share a model "
+                        "(eval/row_runs.py); --out RUNS gets one run per model and rows.json, and "
+                        "arms eval --ckpt RUNS gives each row its own model")
 
 
 def make_source(cfg, source: str, data: str | None, run_dir: str, progress):
@@ -65,6 +71,14 @@ def run(args: argparse.Namespace) -> int:
     from train import loop
 
     cfg = args.cfg
+    variants = None
+    if args.row is not None and args.rows is not None:
+        from arms_jax.plumbing.errors import ConfigError
+        raise ConfigError("--row / --rows: give one (a row's own run, or several rows' models at once)")
+    if args.rows is not None:
+        from eval import row_runs
+        plan = row_runs.plan(row_runs.parse_rows(args.rows), cfg.policy)
+        variants = {name: pc for name, (pc, _) in plan.items()}
     if args.row is not None:
         import dataclasses
 
@@ -78,8 +92,15 @@ def run(args: argparse.Namespace) -> int:
     compile_cache.enable()
     progress = False if args.no_progress else None
     source = make_source(cfg, args.source or "mcap", args.data, args.out, progress)
+    if variants is not None:
+        if cfg.train.dagger_rounds > 0:
+            from arms_jax.plumbing.errors import ConfigError
+            raise ConfigError("--rows: DAgger rolls out one policy; train several rows with --source live or --data")
+        for name, (_, rows) in plan.items():
+            print(f"arms train: model {name} for {', '.join(rows)}", file=sys.stderr)
+        row_runs.write(args.out, plan)
     result = loop.train(cfg, args.data, args.out, resume=args.resume, stop_at=args.stop_at,
-                        progress=progress, source=source, time_limit=args.time_limit)
+                        progress=progress, source=source, time_limit=args.time_limit, variants=variants)
     val = result.last_val or {}
     line = f"arms train: step {result.step}"
     if result.step < cfg.train.steps:
@@ -87,5 +108,9 @@ def run(args: argparse.Namespace) -> int:
     line += f", skipped {result.skipped} non-finite steps"
     if "total" in val:
         line += f", val loss {val['total']:.4f}"
-    print(line + f"; checkpoint {result.checkpoint}", file=sys.stderr)
+    if result.models:
+        line += f"; {len(result.models)} models in {args.out} (rows.json: which row is which)"
+    else:
+        line += f"; checkpoint {result.checkpoint}"
+    print(line, file=sys.stderr)
     return 0
