@@ -22,12 +22,13 @@ policy sees the same streams whatever the batch size, and a run is
 deterministic on CPU. `evaluate` runs `EvalConfig.episodes_per_family`
 episodes of each family and returns their `RolloutLog`s; the logs' specs come
 from `eval.episode_spec` (the stream program and the run's own history).
-`evaluate_rows` runs several agents that share one program (`same_program`:
-the same functions and shared params, differing only in their per-env
-params, e.g. Table 2's switchable rows) as ONE rollout over (row, family,
-episode) triples, each env with its row's per-env params; an episode's seed
+`evaluate_rows` runs several agents that share one program (`same_functions`:
+the same functions, differing in their per-env params, e.g. Table 2's
+switchable rows, and possibly in their shared params, e.g. rows with weights
+of their own, which then run as model blocks) as ONE rollout over (row,
+family, episode) triples, each env with its row's params; an episode's seed
 depends only on (family, index), so each row's logs equal its own `evaluate`
-at the same batch size.
+at the same batch size (its block's size, for model blocks).
 """
 from __future__ import annotations
 
@@ -145,9 +146,10 @@ def compose_episodes(comp: streams.Composer, seed: int, families: Sequence[int],
     return _composer_fn(comp)(episode_keys(seed, families, indices), jnp.asarray(families, jnp.int32))
 
 
-def _runner(env, agent: Agent, chunk: int):
-    """(start, run) jitted for `agent`: cached per its functions, not the Agent, so `params` may differ."""
-    return _compiled(env, agent.init, agent.tick, agent.record, tuple(agent.per_env), chunk)
+def _runner(env, agent: Agent, chunk: int, blocks: int = 1):
+    """(start, run) jitted for `agent`: cached per its functions, not the Agent, so `params` may differ;
+    blocks > 1: the batch is that many equal blocks of envs, each on its own shared params."""
+    return _compiled(env, agent.init, agent.tick, agent.record, tuple(agent.per_env), chunk, blocks)
 
 
 def _shared_params(agent: Agent):
@@ -157,26 +159,38 @@ def _shared_params(agent: Agent):
 
 
 def same_program(a: Agent, b: Agent) -> bool:
-    """Whether `a` and `b` can run in one batch: the same functions (init, tick, record, claims,
-    host_extra, per_env) and the same shared params (the very same arrays), per-env params of one
-    structure."""
+    """Whether `a` and `b` can run in one batch on one set of shared params: the same functions (init,
+    tick, claims, host_extra, per_env), the same shared params (the very same arrays), per-env
+    params of one structure."""
+    if not same_functions(a, b):
+        return False
+    la, lb = jax.tree.leaves(_shared_params(a)), jax.tree.leaves(_shared_params(b))
+    return all(x is y for x, y in zip(la, lb))
+
+
+def same_functions(a: Agent, b: Agent) -> bool:
+    """Whether `a` and `b` can run in one batch, each block of envs on its own shared params (model
+    blocks, `evaluate_rows`): the same functions and per-env keys, shared params of one structure,
+    shapes and dtypes (so they stack), per-env params of one structure."""
     if not all(getattr(a, k) is getattr(b, k) for k in ("init", "tick", "claims", "host_extra")):
         return False
     if a.record != b.record or tuple(a.per_env) != tuple(b.per_env):
         return False
     la, ta = jax.tree.flatten(_shared_params(a))
     lb, tb = jax.tree.flatten(_shared_params(b))
-    if ta != tb or len(la) != len(lb) or not all(x is y for x, y in zip(la, lb)):
+    if ta != tb or len(la) != len(lb) or not all(
+            np.shape(x) == np.shape(y) and jnp.result_type(x) == jnp.result_type(y) for x, y in zip(la, lb)):
         return False
     return all(jax.tree.structure(a.params[k]) == jax.tree.structure(b.params[k]) for k in a.per_env)
 
 
 def group_agents(agents: Sequence[Agent]) -> list[list[int]]:
-    """Indices of `agents` grouped by `same_program` (first-seen order): each group can be one rollout."""
+    """Indices of `agents` grouped by `same_functions` (first-seen order): each group can be one rollout
+    (rows on other shared params, e.g. their own trained weights, as model blocks)."""
     groups: list[list[int]] = []
     for i, a in enumerate(agents):
         for g in groups:
-            if same_program(agents[g[0]], a):
+            if same_functions(agents[g[0]], a):
                 g.append(i)
                 break
         else:
@@ -184,33 +198,81 @@ def group_agents(agents: Sequence[Agent]) -> list[list[int]]:
     return groups
 
 
-def batch_params(agents: Sequence[Agent], rows: Sequence[int]):
+def model_index(agents: Sequence[Agent]) -> list[int]:
+    """Per agent, the index of its shared params among the distinct ones (first-seen order)."""
+    seen: list[int] = []
+    out = []
+    for i, a in enumerate(agents):
+        m = next((j for j, k in enumerate(seen) if same_program(agents[k], a)), None)
+        if m is None:
+            seen.append(i)
+            m = len(seen) - 1
+        out.append(m)
+    return out
+
+
+def batch_params(agents: Sequence[Agent], rows: Sequence[int], blocks: Optional[Sequence[int]] = None):
     """The params of a batch whose env b runs agents[rows[b]] (agents of one program): the shared ones
-    of agents[0], each per-env key stacked to [B, ...] (B = len(rows))."""
+    of agents[0], each per-env key stacked to [B, ...] (B = len(rows)).
+
+    blocks: agent indices, one per model block (`evaluate_rows`): the batch is len(blocks) equal blocks
+    of envs, block m running agents[blocks[m]]'s shared params, which are stacked to [M, ...]."""
     a0 = agents[0]
+    rows = [int(r) for r in rows]
+    shared = _shared_params(a0)
+    if blocks is not None and len(blocks) > 1:
+        per = len(rows) // len(blocks)
+        require(per * len(blocks) == len(rows), "batch_params rows", f"{len(blocks)} equal blocks",
+                len(rows), ConfigError)
+        shared = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]),
+                              *[_shared_params(agents[m]) for m in blocks])
     if not a0.per_env:
-        return a0.params
+        return shared
     require(isinstance(a0.params, dict), f"{a0.name} params", "a dict when Agent.per_env is set",
             type(a0.params).__name__, ConfigError)
-    out = dict(a0.params)
-    rows = [int(r) for r in rows]
+    out = dict(shared)
     for k in a0.per_env:
         out[k] = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(xs[r]) for r in rows]),
                               *[a.params[k] for a in agents])
     return out
 
 
+def _blocked(tree, m: int):
+    """[B, ...] -> [m, B / m, ...] on every leaf."""
+    return jax.tree.map(lambda x: x.reshape((m, x.shape[0] // m) + x.shape[1:]), tree)
+
+
+def _unblocked(tree):
+    """[m, B / m, ...] -> [B, ...] on every leaf."""
+    return jax.tree.map(lambda x: x.reshape((x.shape[0] * x.shape[1],) + x.shape[2:]), tree)
+
+
 @functools.lru_cache(maxsize=16)
-def _compiled(env, init, tick_fn, record: tuple, per_env: tuple, chunk: int):
+def _compiled(env, init, tick_fn, record: tuple, per_env: tuple, chunk: int, blocks: int = 1):
     # sim_mjx.expert caches per-scene constants on first use; building them inside a trace would
     # cache tracers that a later trace (another chunk length, the video run) then leaks. Build them
     # eagerly here first.
     from sim_mjx import expert
     expert._constants(env.scene)
+
+    def blocked_params(params):
+        # model blocks: shared params are [M, ...] already, per-env ones [B, ...] -> [M, B / M, ...]
+        if not per_env:
+            return params
+        return {k: (_blocked(v, blocks) if k in per_env else v) for k, v in params.items()}
+
+    def step_batch(params, s, a, programs, extra):
+        if blocks == 1:
+            return tick_fn(env, params, s, a, programs, extra)
+        # one program for every block, each on its own shared params (vmapped over the block axis)
+        fn = lambda p, s_, a_, pr, x: tick_fn(env, p, s_, a_, pr, x)  # noqa: E731
+        return _unblocked(jax.vmap(fn)(blocked_params(params), *(_blocked(t, blocks) for t in (s, a, programs,
+                                                                                                extra))))
+
     def run(params, states, astates, programs, extra):
         def tick(carry, _):
             s, a = carry
-            s, a, f, info = tick_fn(env, params, s, a, programs, extra)
+            s, a, f, info = step_batch(params, s, a, programs, extra)
             rec = {k: info[k] for k in record}
             rec["nan_reset"] = s.info["nan_reset"]
             rec["contact_full"] = s.info["contact_full"]
@@ -224,7 +286,10 @@ def _compiled(env, init, tick_fn, record: tuple, per_env: tuple, chunk: int):
             s = env.reset(k_env)
             return s, init(env, p, k_pol, s, x)
         axes = {k: (0 if k in per_env else None) for k in params} if per_env else None
-        return jax.vmap(one, in_axes=(axes, 0, 0))(params, keys, extra)
+        envs = lambda p, ks, xs: jax.vmap(one, in_axes=(axes, 0, 0))(p, ks, xs)  # noqa: E731
+        if blocks == 1:
+            return envs(params, keys, extra)
+        return _unblocked(jax.vmap(envs)(blocked_params(params), _blocked(keys, blocks), _blocked(extra, blocks)))
     return jax.jit(start), jax.jit(run, donate_argnums=(1, 2))
 
 
@@ -246,10 +311,11 @@ class Run(NamedTuple):
 
 
 def rollout(env, agent: Agent, programs, keys: jax.Array, ticks: int, chunk: int = 50, split: str = "heldout",
-            desc: str = "", params=None) -> Run:
+            desc: str = "", params=None, blocks: int = 1) -> Run:
     """Run `agent` on a batch of B programs (keys [B, 2]) for `ticks` ticks from reset (chunks of
     `chunk` ticks). params: the batch's params (`batch_params`: per-env keys [B, ...]); default
-    `agent.params` with its per-env keys broadcast to every env."""
+    `agent.params` with its per-env keys broadcast to every env. blocks: M > 1 when the batch is M
+    equal blocks of envs whose shared params are stacked [M, ...] (`batch_params(..., blocks=)`)."""
     require(ticks >= 1, "stream.ticks", "an int >= 1", ticks, ConfigError)
     chunk = _chunk_length(ticks, chunk)
     host_programs = jax.tree.map(np.asarray, programs)
@@ -257,7 +323,8 @@ def rollout(env, agent: Agent, programs, keys: jax.Array, ticks: int, chunk: int
     if params is None:
         params = batch_params([agent], [0] * B)
     extra = agent.host_extra(host_programs, split) if agent.host_extra is not None else jnp.zeros((B,))
-    start, run = _runner(env, agent, chunk)
+    require(B % blocks == 0, "rollout batch", f"a multiple of its {blocks} model blocks", B, ConfigError)
+    start, run = _runner(env, agent, chunk, blocks)
     t0 = time.perf_counter()
     states, astates = start(params, keys, extra)
     outs = []
@@ -266,7 +333,7 @@ def rollout(env, agent: Agent, programs, keys: jax.Array, ticks: int, chunk: int
         while done < ticks:
             n = min(chunk, ticks - done)
             if n != chunk:   # the tail: a second compiled length (only when ticks % chunk != 0)
-                _, run_tail = _runner(env, agent, n)
+                _, run_tail = _runner(env, agent, n, blocks)
                 states, astates, out = run_tail(params, states, astates, programs, extra)
             else:
                 states, astates, out = run(params, states, astates, programs, extra)
@@ -334,10 +401,13 @@ def evaluate_rows(env, agents: Sequence[Agent], comp: streams.Composer, cfg: Eva
                   skip: Optional[Sequence[set]] = None,
                   on_batch: Optional[Callable[[list[tuple[int, RolloutLog]]], None]] = None
                   ) -> tuple[list[list[RolloutLog]], list[dict]]:
-    """The plan's episodes of every agent (R agents of one program, `same_program`) as ONE rollout:
+    """The plan's episodes of every agent (R agents of one program, `same_functions`) as ONE rollout:
     the R x E (row, family, episode) triples, episode-major with the rows interleaved, in batches
     of `batch` envs, env b running its row's per-env params (`batch_params`). Episodes are seeded
     by (family, index) alone, so row r's logs equal `evaluate(env, agents[r], ...)` at this batch.
+    Agents on different shared params (rows with their own trained weights) run as model blocks
+    (`plan_batches`): each batch is R equal blocks of batch // R envs, one per row, the tick vmapped
+    over the blocks with each block's params, so every row of the group still runs in one program.
 
     skip: per row, (family letter, episode index) pairs it already has (a resumed evaluation): they
     leave the plan. on_batch: called after every batch with its (row index, log) pairs, so a caller
@@ -351,32 +421,37 @@ def evaluate_rows(env, agents: Sequence[Agent], comp: streams.Composer, cfg: Eva
     comp.check()
     require(len(agents) >= 1, "evaluate_rows agents", "at least one Agent", len(agents), ConfigError)
     a0 = agents[0]
-    odd = [a.name for a in agents[1:] if not same_program(a0, a)]
-    require(not odd, "evaluate_rows agents", f"agents sharing {a0.name}'s program (same_program)", odd,
+    odd = [a.name for a in agents[1:] if not same_functions(a0, a)]
+    require(not odd, "evaluate_rows agents", f"agents sharing {a0.name}'s program (same_functions)", odd,
             ConfigError)
     R = len(agents)
     skip = [set()] * R if skip is None else [set(x) for x in skip]
     require(len(skip) == R, "evaluate_rows skip", f"one set per agent ({R})", len(skip), ConfigError)
     plan = [(r, f, i) for f, i in episode_plan(cfg, families, episodes, first) for r in range(R)
             if (streams.FAMILIES[f], i) not in skip[r]]
+    # rows on different shared params (their own weights) run as model blocks: one block per row
+    blocked = R > 1 and len(set(model_index(agents))) > 1
     rxy = spec_lib.receptacle_xy(env.scene)
     logs: list[list[RolloutLog]] = [[] for _ in range(R)]
     seconds, nan_resets, full_ticks, kept, kept_rows = 0.0, [0] * R, [0] * R, [], []
     name = a0.name if R == 1 else f"{a0.name} +{R - 1} rows"
-    for b0 in range(0, len(plan), batch):
-        part = plan[b0:b0 + batch]
-        rows, fams, idx = [p[0] for p in part], [p[1] for p in part], [p[2] for p in part]
-        pad = batch - len(part)               # keep one compiled batch size
-        rows_p, fams_p, idx_p = rows + rows[:1] * pad, fams + fams[:1] * pad, idx + idx[:1] * pad
+    done_n = 0
+    for part, real in plan_batches(plan, R, batch, blocked):
+        rows_p, fams_p, idx_p = [p[0] for p in part], [p[1] for p in part], [p[2] for p in part]
         programs, keys = compose_episodes(comp, cfg.seed, fams_p, idx_p)
+        done_n += int(sum(real))
         run = rollout(env, a0, programs, keys, ticks, chunk=chunk, split=cfg.split,
-                      desc=f"{name} {b0 + len(part)}/{len(plan)}", params=batch_params(agents, rows_p))
-        if pad:
-            run = Run(*(jax.tree.map(lambda x: x[:len(part)], v) if k != "seconds" else v
+                      desc=f"{name} {done_n}/{len(plan)}",
+                      params=batch_params(agents, rows_p, blocks=list(range(R)) if blocked else None),
+                      blocks=R if blocked else 1)
+        sel = np.flatnonzero(real)
+        if len(sel) < len(part):              # padding envs (one compiled batch size): dropped
+            run = Run(*(jax.tree.map(lambda x: np.asarray(x)[sel], v) if k != "seconds" else v
                         for k, v in run._asdict().items()))
+        rows, idx = [rows_p[j] for j in sel], [idx_p[j] for j in sel]
         seconds += run.seconds
-        nan = run.records["nan_reset"].reshape(len(part), -1).sum(1)
-        full = run.records["contact_full"].reshape(len(part), -1).sum(1)
+        nan = run.records["nan_reset"].reshape(len(sel), -1).sum(1)
+        full = run.records["contact_full"].reshape(len(sel), -1).sum(1)
         done = []
         for r, lg, n, c in zip(rows, logs_from_run(run, a0, cfg, env.cfg.ctrl_dt, idx, rxy), nan, full):
             logs[r].append(lg)
@@ -403,6 +478,35 @@ def evaluate_rows(env, agents: Sequence[Agent], comp: streams.Composer, cfg: Eva
             st["programs"] = jax.tree.map(lambda x: x[sel], all_programs)
         stats.append(st)
     return logs, stats
+
+
+def plan_batches(plan: Sequence[tuple], rows: int, batch: int, blocked: bool) -> list[tuple[list, list[bool]]]:
+    """The batches of an `evaluate_rows` plan ((row, family, episode) triples): (entries [B], real [B]),
+    padded to one batch size with repeats of a real entry (real False; their results are dropped).
+
+    Not blocked: consecutive runs of `batch` entries. Blocked (rows on their own params): every batch
+    is `rows` equal blocks of batch // rows envs, block r holding row r's next entries in plan order."""
+    if not blocked:
+        out = []
+        for b0 in range(0, len(plan), batch):
+            part = list(plan[b0:b0 + batch])
+            pad = batch - len(part)
+            out.append((part + part[:1] * pad, [True] * len(part) + [False] * pad))
+        return out
+    per = batch // rows
+    require(per >= 1, "--batch", f"at least one env per row of the rollout ({rows} rows)", batch, ConfigError)
+    queues = [[p for p in plan if p[0] == r] for r in range(rows)]
+    n = max(-(-len(q) // per) for q in queues)
+    out = []
+    for k in range(n):
+        part, real = [], []
+        for r, q in enumerate(queues):
+            take = q[k * per:(k + 1) * per]
+            fill = take[:1] or q[-1:] or [(r, 0, 0)]    # a row with nothing left repeats an entry of its own
+            part += take + fill * (per - len(take))
+            real += [True] * len(take) + [False] * (per - len(take))
+        out.append((part, real))
+    return out
 
 
 def composer_for(env, ticks: int, split: str = "heldout", path: Optional[str] = None,

@@ -1,6 +1,8 @@
 """The Online protocol's bridge: stream programs -> episode specs, seeding, and (slow) oracle rollouts."""
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import numpy as np
 import pytest
@@ -143,3 +145,64 @@ def test_oracle_rollout_logs_match_its_task_table():
     for lg in logs:
         assert lg.claims == ()          # nothing completed in 60 ticks
         assert (lg.arm_distance > 0).all()
+
+
+def test_plan_batches_give_every_row_an_equal_block():
+    plan = [(r, f, i) for f in range(2) for i in range(3) for r in range(3) if not (r == 2 and i > 0)]
+    # not blocked: consecutive runs, the last padded with its first entry
+    flat = online.plan_batches(plan, 3, 4, blocked=False)
+    assert [p for part, real in flat for p, ok in zip(part, real) if ok] == plan
+    assert all(len(part) == 4 for part, _ in flat) and flat[-1][0][-1] == flat[-1][0][0]
+    # blocked: every batch is 3 blocks of 2 envs, block r only row r's entries, in plan order
+    blocks = online.plan_batches(plan, 3, 6, blocked=True)
+    for part, real in blocks:
+        assert len(part) == 6 and [p[0] for p in part] == [0, 0, 1, 1, 2, 2]
+    for r in range(3):
+        got = [p for part, real in blocks for p, ok in zip(part, real) if ok and p[0] == r]
+        assert got == [p for p in plan if p[0] == r]
+    assert sum(sum(real) for _, real in blocks) == len(plan)        # row 2 (2 entries) is padded, not lost
+    with pytest.raises(online.ConfigError, match="--batch"):
+        online.plan_batches(plan, 3, 2, blocked=True)
+
+
+class _ToyState(NamedTuple):
+    info: dict
+
+
+class _ToyProg(NamedTuple):
+    family: jax.Array
+
+
+def test_model_blocks_run_each_block_on_its_own_params():
+    """A toy agent whose value grows by w * (1 + sw) per tick: w is shared (one per model block), sw
+    per env. Two agents on different w in one blocked rollout give each env its own row's closed form."""
+    import jax.numpy as jnp
+
+    from sim_mjx.config import SimConfig
+    from sim_mjx.scene import build_scene
+
+    scene = build_scene(SimConfig(num_slots=8))
+    zero = jnp.zeros((), bool)
+    env = type("ToyEnv", (), {"scene": scene, "reset": staticmethod(
+        lambda key: _ToyState({"nan_reset": zero, "contact_full": zero}))})()
+
+    def init(env, params, key, state, extra):
+        return jnp.zeros((), jnp.float32)
+
+    def tick(env, params, states, v, programs, extra):
+        v = v + params["w"] * (1.0 + params["sw"])
+        return states, v, v, {"v": v}
+
+    agents = [online.Agent(f"m{k}", init, tick, params={"w": jnp.float32(w), "sw": jnp.float32(sw)},
+                           record=("v",), per_env=("sw",)) for k, (w, sw) in enumerate([(1, 0), (10, 1)])]
+    assert online.same_functions(*agents) and not online.same_program(*agents)
+    assert online.model_index(agents + agents[:1]) == [0, 1, 0]
+    rows = [0, 0, 1, 1]
+    params = online.batch_params(agents, rows, blocks=[0, 1])
+    assert params["w"].shape == (2,) and params["sw"].shape == (4,)
+    run = online.rollout(env, agents[0], _ToyProg(jnp.zeros(4, jnp.int32)), jnp.zeros((4, 2), jnp.uint32),
+                         ticks=5, chunk=5, params=params, blocks=2)
+    np.testing.assert_allclose(run.records["v"][:, -1], [5, 5, 100, 100])
+    with pytest.raises(online.ConfigError, match="model blocks"):
+        online.rollout(env, agents[0], _ToyProg(jnp.zeros(3, jnp.int32)), jnp.zeros((3, 2), jnp.uint32),
+                       ticks=5, params=online.batch_params(agents, [0, 1, 1]), blocks=2)

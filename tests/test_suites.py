@@ -198,8 +198,10 @@ def _fake_run(path, cfg, seed):
 
 def test_a_row_with_its_own_run_reads_its_weights_and_runs_apart(tmp_path):
     """`--row-ckpt MemoryVLA=RUN2` (a run trained as the row, `arms train --row MemoryVLA`): that row's
-    agent holds RUN2's weights and the row's config, the other rows the main run's; it no longer shares
-    the switchable rows' rollout. Bad names fail before anything is built."""
+    agent holds RUN2's weights and the row's config, the other rows the main run's; under tiny its
+    16-entry memory is another program, so it runs apart (a row on its own weights and the same program
+    joins the group as a model block: test_rows_on_their_own_weights_run_as_model_blocks_equal_to_alone).
+    Bad names fail before anything is built."""
     import dataclasses
 
     import numpy as np
@@ -256,3 +258,43 @@ def test_train_row_flag_sets_the_rows_policy_config(monkeypatch, tmp_path):
     assert seen["policy"].memory_mode == "no_agent_tags" and seen["policy"].hard_interrupt
     assert arms_main(["train", "--preset", "tiny", "--source", "live", "--out", str(tmp_path / "r"),
                       "--row", "Oracle / Human"]) != 0
+
+
+@pytest.mark.slow   # about 2 min cold: the tiny policy on physics, twice
+def test_rows_on_their_own_weights_run_as_model_blocks_equal_to_alone(tmp_path):
+    """ARMS and SwitchVLA on different weights (as with `arms train --rows`) share one program, so they
+    run as ONE rollout in model blocks (each block its row's weights); each row's logs equal its own
+    rollout at the block's batch size: every discrete fact exactly, the float ones (arm distance and
+    speed, from physics the block axis batches differently) to float32 rounding. Fresh tiny weights
+    from two seeds, 30 ticks."""
+    import jax
+    import numpy as np
+
+    from arms_jax.policy import Policy
+    from eval import baselines as B
+    from eval import online
+    from eval.rollout_log import to_dict
+
+    cfg = config_lib.override(config_lib.preset("tiny"), {"stream.skill_ticks": "6"})
+    st = suites._setup(cfg, None, 2, (B.ORACLE_DECISIONS,), None, 2, 30, ("B",))
+    policy = Policy(cfg.policy, cfg.model, st.env.scene.num_slots, st.env.scene)
+    w = [policy.init_params(jax.random.PRNGKey(k)) for k in (0, 1)]
+    agents = [B.make_agent(r, Policy, cfg.policy, cfg.model, p, st.env.scene, st.ecfg.split)
+              for r, p in ((B.ARMS, w[0]), ("SwitchVLA", w[1]))]
+    assert online.group_agents(agents) == [[0, 1]] and online.model_index(agents) == [0, 1]
+    logs, stats = online.evaluate_rows(st.env, agents, st.comp, st.ecfg, ticks=30, batch=4, families=("B",),
+                                       keep_runs=True)
+    assert [s["rollout_rows"] for s in stats] == [2, 2] and [len(x) for x in logs] == [2, 2]
+    for k, a in enumerate(agents):
+        alone, st1 = online.evaluate(st.env, a, st.comp, st.ecfg, ticks=30, batch=2, families=("B",),
+                                     keep_runs=True)
+        for x, y in zip(alone, logs[k]):
+            dx, dy = to_dict(x), to_dict(y)
+            ax, ay = dx.pop("arrays"), dy.pop("arrays")
+            assert dx == dy and ax.keys() == ay.keys(), a.name
+            for name in ax:
+                if ax[name]["dtype"].startswith("float"):
+                    np.testing.assert_allclose(ay[name]["data"], ax[name]["data"], atol=1e-5, err_msg=name)
+                else:
+                    assert ax[name] == ay[name], (a.name, name)
+        np.testing.assert_array_equal(st1["records"]["backbone_called"], stats[k]["records"]["backbone_called"])

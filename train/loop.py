@@ -260,11 +260,16 @@ def _models_of(cfg: config_lib.RunConfig, run_dir: Path, variants: Optional[Mapp
             raise ConfigError(f"variants: expected a plain folder name, got {name!r}")
         out.append(_Model(name, dataclasses.replace(cfg, policy=pc), run_dir / name))
         config_lib.validate(out[-1].cfg)
-    shared = {canonical_config(m.cfg.policy) for m in out}
-    if len(shared) > 1:
-        from arms_jax.policy import SWITCHED
-        raise ConfigError(f"variants: models trained at once may differ only in {', '.join(SWITCHED)}; "
-                          f"{', '.join(m.name for m in out)} differ in more")
+    first = canonical_config(out[0].cfg.policy)
+    for m in out[1:]:
+        other = canonical_config(m.cfg.policy)
+        diff = [f"{f.name} {getattr(first, f.name)!r} vs {getattr(other, f.name)!r}"
+                for f in dataclasses.fields(first) if getattr(first, f.name) != getattr(other, f.name)]
+        if diff:
+            from arms_jax.policy import SWITCHED
+            raise ConfigError(f"variants: models trained at once may differ only in {', '.join(SWITCHED)}; "
+                              f"{out[0].name} and {m.name} differ in policy." + ", policy.".join(diff)
+                              + "; train one of them apart (arms train --row NAME)")
     return out
 
 
