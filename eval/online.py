@@ -399,8 +399,8 @@ def evaluate_rows(env, agents: Sequence[Agent], comp: streams.Composer, cfg: Eva
                   batch: int, families: Sequence[str] = streams.FAMILIES, episodes: Optional[int] = None,
                   chunk: int = 50, keep_runs: bool = False, first: int = 0,
                   skip: Optional[Sequence[set]] = None,
-                  on_batch: Optional[Callable[[list[tuple[int, RolloutLog]]], None]] = None
-                  ) -> tuple[list[list[RolloutLog]], list[dict]]:
+                  on_batch: Optional[Callable[[list[tuple[int, RolloutLog]]], None]] = None,
+                  model_blocks: Optional[bool] = None) -> tuple[list[list[RolloutLog]], list[dict]]:
     """The plan's episodes of every agent (R agents of one program, `same_functions`) as ONE rollout:
     the R x E (row, family, episode) triples, episode-major with the rows interleaved, in batches
     of `batch` envs, env b running its row's per-env params (`batch_params`). Episodes are seeded
@@ -408,6 +408,10 @@ def evaluate_rows(env, agents: Sequence[Agent], comp: streams.Composer, cfg: Eva
     Agents on different shared params (rows with their own trained weights) run as model blocks
     (`plan_batches`): each batch is R equal blocks of batch // R envs, one per row, the tick vmapped
     over the blocks with each block's params, so every row of the group still runs in one program.
+    model_blocks: False runs each model's rows as a rollout of their own instead; None (default)
+    picks blocks on an accelerator only: under the block vmap the policy's batch-level `lax.cond`
+    (skip the backbone when no env wakes) becomes a select, which a latency-bound GPU hides and a
+    compute-bound CPU pays for (docs/BENCHMARKS.md, "Rows on their own weights").
 
     skip: per row, (family letter, episode index) pairs it already has (a resumed evaluation): they
     leave the plan. on_batch: called after every batch with its (row index, log) pairs, so a caller
@@ -416,7 +420,8 @@ def evaluate_rows(env, agents: Sequence[Agent], comp: streams.Composer, cfg: Eva
     Returns (logs [R][E], stats [R]): per row {"episodes" (its E), "ticks", "seconds" and
     "episodes_per_s" (of the whole shared rollout: R x E episodes), "nan_resets" and
     "contact_full_ticks" (its own),
-    "rollout_rows" (R), "records" [E, T, ...] and "programs" [E] (its own, when keep_runs)}.
+    "rollout_rows" (R), "rollout_agents" (indices of the agents in its rollout), "model_blocks",
+    "records" [E, T, ...] and "programs" [E] (its own, when keep_runs)}.
     """
     comp.check()
     require(len(agents) >= 1, "evaluate_rows agents", "at least one Agent", len(agents), ConfigError)
@@ -424,13 +429,29 @@ def evaluate_rows(env, agents: Sequence[Agent], comp: streams.Composer, cfg: Eva
     odd = [a.name for a in agents[1:] if not same_functions(a0, a)]
     require(not odd, "evaluate_rows agents", f"agents sharing {a0.name}'s program (same_functions)", odd,
             ConfigError)
+    models = model_index(agents)
+    if model_blocks is None:
+        model_blocks = jax.default_backend() != "cpu"
+    if len(set(models)) > 1 and not model_blocks:    # one rollout per model, its rows together
+        out_logs: list = [None] * len(agents)
+        out_stats: list = [None] * len(agents)
+        for m in sorted(set(models)):
+            ids = [i for i, k in enumerate(models) if k == m]
+            lg, stt = evaluate_rows(env, [agents[i] for i in ids], comp, cfg, ticks=ticks, batch=batch,
+                                    families=families, episodes=episodes, chunk=chunk, keep_runs=keep_runs,
+                                    first=first, skip=None if skip is None else [skip[i] for i in ids],
+                                    on_batch=None if on_batch is None else
+                                    (lambda done, ids=ids: on_batch([(ids[r], g) for r, g in done])))
+            for i, a, b in zip(ids, lg, stt):
+                out_logs[i], out_stats[i] = a, dict(b, rollout_agents=ids)
+        return out_logs, out_stats
     R = len(agents)
     skip = [set()] * R if skip is None else [set(x) for x in skip]
     require(len(skip) == R, "evaluate_rows skip", f"one set per agent ({R})", len(skip), ConfigError)
     plan = [(r, f, i) for f, i in episode_plan(cfg, families, episodes, first) for r in range(R)
             if (streams.FAMILIES[f], i) not in skip[r]]
     # rows on different shared params (their own weights) run as model blocks: one block per row
-    blocked = R > 1 and len(set(model_index(agents))) > 1
+    blocked = R > 1 and len(set(models)) > 1
     rxy = spec_lib.receptacle_xy(env.scene)
     logs: list[list[RolloutLog]] = [[] for _ in range(R)]
     seconds, nan_resets, full_ticks, kept, kept_rows = 0.0, [0] * R, [0] * R, [], []
@@ -471,7 +492,7 @@ def evaluate_rows(env, agents: Sequence[Agent], comp: streams.Composer, cfg: Eva
         st = {"episodes": len(logs[r]), "ticks": ticks, "seconds": seconds,
               "episodes_per_s": len(plan) / seconds if seconds > 0 else None, "nan_resets": nan_resets[r],
               "contact_full_ticks": full_ticks[r],
-              "rollout_rows": R}
+              "rollout_rows": R, "rollout_agents": list(range(R)), "model_blocks": blocked}
         if keep_runs:
             sel = np.asarray(kept_rows) == r
             st["records"] = {k: v[sel] for k, v in all_records.items()}

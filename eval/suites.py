@@ -294,8 +294,9 @@ def _evaluate_rows(st: _Setup, out: Path, families: Sequence[str], instructions:
                         **({"resumed_with": len(have[r])} if have[r] else {}),
                         "wall_s": wall, "nan_resets": stats["nan_resets"],
                         "contact_full_ticks": stats["contact_full_ticks"], "device": str(jax.devices()[0]),
-                        "rollout_rows": len(group),
-                        **({"rollout_group": " + ".join(group)} if len(group) > 1 else {})}
+                        "rollout_rows": stats["rollout_rows"],
+                        **({"rollout_group": " + ".join(group[i] for i in stats["rollout_agents"]),
+                            "model_blocks": stats["model_blocks"]} if stats["rollout_rows"] > 1 else {})}
             atomic_write_json(out / "logs" / f"{slug(r)}.stats.json", extra[r])
             if want:
                 kept[r] = {k: stats["records"][k] for k in want}

@@ -82,7 +82,8 @@ def test_an_interrupted_row_resumes_with_the_episodes_it_kept(tmp_path, monkeypa
             on_batch([(0, lg) for lg in part])
             if kill["after"] is not None and len(ran) >= kill["after"]:
                 raise KeyboardInterrupt
-        return [logs], [{"episodes": len(logs), "episodes_per_s": 1.0, "nan_resets": 0, "contact_full_ticks": 0}]
+        return [logs], [{"episodes": len(logs), "episodes_per_s": 1.0, "nan_resets": 0, "contact_full_ticks": 0,
+                         "rollout_rows": 1, "rollout_agents": [0], "model_blocks": False}]
 
     monkeypatch.setattr(online, "evaluate_rows", fake)
     cfg = config_lib.override(config_lib.preset("tiny"), {"stream.skill_ticks": "200"})
@@ -283,7 +284,7 @@ def test_rows_on_their_own_weights_run_as_model_blocks_equal_to_alone(tmp_path):
               for r, p in ((B.ARMS, w[0]), ("SwitchVLA", w[1]))]
     assert online.group_agents(agents) == [[0, 1]] and online.model_index(agents) == [0, 1]
     logs, stats = online.evaluate_rows(st.env, agents, st.comp, st.ecfg, ticks=30, batch=4, families=("B",),
-                                       keep_runs=True)
+                                       keep_runs=True, model_blocks=True)
     assert [s["rollout_rows"] for s in stats] == [2, 2] and [len(x) for x in logs] == [2, 2]
     for k, a in enumerate(agents):
         alone, st1 = online.evaluate(st.env, a, st.comp, st.ecfg, ticks=30, batch=2, families=("B",),
