@@ -13,6 +13,12 @@ the scanned layer stack once, not once per layer; it is reported beside as
 `xla_TFLOP_per_step`. MFU = model FLOPs/s / peak, with the peak bf16 dense
 FLOP/s of the card (`--peak-tflops` to override; none on CPU).
 
+`--models 1,4` times each preset once per number of models trained at once
+(`arms train --rows`: one vmapped step over a model axis, the paper's rows'
+switches in turn): `model_steps_per_s` counts every model's step, and
+`speedup` (against the first count listed) says what training them together
+gains over one at a time.
+
 `--attention xla,cudnn` times each preset once per attention implementation
 (model.attention_impl) in one table; `speedup` is the first listed
 implementation's step time over the row's, `attention_used` what the traced
@@ -41,6 +47,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "nothing, dots, dots_no_batch")
     p.add_argument("--attention", default="auto", help="comma-separated model.attention_impl values, one "
                    "row each: auto, xla (einsum reference), cudnn (fused kernel, GPU + bf16)")
+    p.add_argument("--models", default="1", help="comma-separated numbers of models trained at once (one row "
+                   "each; the paper's rows' switches in turn, as arms train --rows)")
     p.add_argument("--peak-tflops", type=float, default=None, help="peak FLOP/s of the device (TFLOP/s)")
     p.add_argument("--out", default="bench_out", help="where train.md / train.jsonl go")
 
@@ -107,7 +115,7 @@ def _prefix_tokens(tables, params, batch: dict) -> int:
     return int(c.mask.shape[-1])
 
 
-def bench_preset(name: str, args, batch_size=None, attention: str = "auto") -> dict:
+def bench_preset(name: str, args, batch_size=None, attention: str = "auto", models: int = 1) -> dict:
     import jax
     import numpy as np
 
@@ -127,14 +135,23 @@ def bench_preset(name: str, args, batch_size=None, attention: str = "auto") -> d
                                 "model.attention_impl": attention})
     check_attention_here(cfg.model)
     batch, vocab = synthetic_batch(cfg, bs)
-    tables = B.make_tables(vocab, cfg.policy, cfg.model, NUM_SLOTS)
+    switches = None
+    if models > 1:   # as arms train --rows: one Policy, each model's switches as data
+        from arms_jax.policy import Switches, canonical_config
+        from eval import row_runs
+        pcs = [pc for pc, _ in row_runs.plan(row_runs.ROW_SETS["paper"], cfg.policy).values()]
+        switches = step_lib.stack_states([Switches.of(pcs[i % len(pcs)]) for i in range(models)])
+        tables = B.make_tables(vocab, canonical_config(cfg.policy), cfg.model, NUM_SLOTS)
+    else:
+        tables = B.make_tables(vocab, cfg.policy, cfg.model, NUM_SLOTS)
     mesh = mesh_lib.make_mesh(args.fsdp)
     opt = step_lib.make_optimizer(cfg.train)
     stats = {k: normalize.NormStats(*(np.full(14, v, np.float32) for v in (0.0, 1.0, -1.0, 1.0)))
              for k in B.NORM_KEYS}
-    fresh = lambda: step_lib.init_state(B.init_params(tables, jax.random.PRNGKey(0), stats["action"]), opt)  # noqa: E731
+    one = lambda: step_lib.init_state(B.init_params(tables, jax.random.PRNGKey(0), stats["action"]), opt)  # noqa: E731
+    fresh = (lambda: step_lib.stack_states([one()] * models)) if models > 1 else one  # noqa: E731
     shape = jax.eval_shape(fresh)
-    steps = step_lib.make_steps(cfg.model, cfg.train, tables, mesh, shape)
+    steps = step_lib.make_steps(cfg.model, cfg.train, tables, mesh, shape, switches=switches)
     state = jax.jit(fresh, out_shardings=step_lib.state_shardings(shape, mesh))()
     norm, dev_batch = step_lib.put_norm(stats, mesh), step_lib.put_batch(batch, mesh)
 
@@ -144,8 +161,9 @@ def bench_preset(name: str, args, batch_size=None, attention: str = "auto") -> d
     compile_s = time.perf_counter() - t0
     used = "+".join(sorted(L.attention_choices(reset=True))) or "-"
     xla_flops = _flops(compiled)
-    prefix_tokens = _prefix_tokens(tables, state.params, batch)
-    flops = bs * flow_train_flops(cfg.model, prefix_tokens)
+    prefix_tokens = _prefix_tokens(tables, step_lib.unstack_state(state.params, 0) if models > 1 else state.params,
+                                   batch)
+    flops = models * bs * flow_train_flops(cfg.model, prefix_tokens)
     state, m = steps.train(state, dev_batch, norm)  # warm-up
     jax.block_until_ready(m)
     best = float("inf")
@@ -163,12 +181,13 @@ def bench_preset(name: str, args, batch_size=None, attention: str = "auto") -> d
     return {"preset": name, "params_M": count_params(cfg.model)["total"] / 1e6, "batch": bs,
             "dtype": cfg.model.dtype, "attention": attention, "attention_used": used,
             "remat": cfg.model.remat_policy if cfg.model.remat else "off",
-            "devices": f"{jax.device_count()}x {kind}", "compile_s": compile_s,
-            "steps_per_s": 1.0 / best, "samples_per_s": bs / best, "step_ms": best * 1e3,
+            "devices": f"{jax.device_count()}x {kind}", "compile_s": compile_s, "models": models,
+            "steps_per_s": 1.0 / best, "model_steps_per_s": models / best, "samples_per_s": bs / best,
+            "step_ms": best * 1e3, "model_step_ms": best * 1e3 / models,
             "prefix_tokens": prefix_tokens, "TFLOP_per_step": flops / 1e12, "TFLOP_per_s": achieved / 1e12,
             "xla_TFLOP_per_step": xla_flops / 1e12,
             "MFU": (achieved / peak_total) if peak_total else "n/a",
-            "loss_finite": bool(np.isfinite(float(m["total"])))}
+            "loss_finite": bool(np.all(np.isfinite(np.asarray(m["total"]))))}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -186,14 +205,22 @@ def run(args: argparse.Namespace) -> int:
             check_attention_here(config.override(config.preset(item.partition(":")[0]),
                                                  {"model.attention_impl": a}).model)
     compile_cache.enable()
+    try:
+        counts = [int(x) for x in args.models.split(",") if x.strip()]
+    except ValueError:
+        counts = []
+    if not counts or min(counts) < 1:
+        from arms_jax.plumbing.errors import ConfigError
+        raise ConfigError(f"--models: expected comma-separated ints >= 1, got {args.models!r}")
     rows = []
     for item in items:
         name, _, bs = item.partition(":")
         for a in attns:
-            rows.append(bench_preset(name, args, int(bs) if bs else None, a))
-            print(rows[-1], flush=True)
-    add_speedups(rows, "step_ms", ("preset", "batch"))
+            for n in counts:
+                rows.append(bench_preset(name, args, int(bs) if bs else None, a, n))
+                print(rows[-1], flush=True)
+    add_speedups(rows, "model_step_ms", ("preset", "batch"))
     write_results(args.out, "train", rows,
                   header=f"python -m eval.bench train --presets {args.presets} --steps {args.steps} "
-                         f"--attention {args.attention}\n")
+                         f"--attention {args.attention} --models {args.models}\n")
     return 0
