@@ -273,9 +273,9 @@ def _models_of(cfg: config_lib.RunConfig, run_dir: Path, variants: Optional[Mapp
     return out
 
 
-def _check_run_dirs(models: list[_Model], resume: bool) -> Optional[int]:
-    """The step every model's latest checkpoint is at (None for a fresh run); clear errors for a fresh
-    run over checkpoints, a resume without them, models at different steps or a changed config."""
+def _check_run_dirs(models: list[_Model], resume: bool) -> None:
+    """Clear errors for a fresh run over checkpoints, a resume without them, models whose latest
+    checkpoints are at different steps, or a changed config."""
     have = {m.run_dir: checkpoint.latest(m.ckpt_dir) for m in models}
     for m in models:
         if resume and have[m.run_dir] is None:
@@ -290,7 +290,6 @@ def _check_run_dirs(models: list[_Model], resume: bool) -> Optional[int]:
     if resume and len(set(have.values())) > 1:
         raise CheckpointError("--resume: the models' latest checkpoints are at different steps ("
                               + ", ".join(f"{m.name}: {have[m.run_dir]}" for m in models) + ")")
-    return next(iter(have.values())) if resume else None
 
 
 # ----------------------------------------------------------------------------- the run
