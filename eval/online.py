@@ -451,7 +451,7 @@ def evaluate_rows(env, agents: Sequence[Agent], comp: streams.Composer, cfg: Eva
     plan = [(r, f, i) for f, i in episode_plan(cfg, families, episodes, first) for r in range(R)
             if (streams.FAMILIES[f], i) not in skip[r]]
     # rows on different shared params (their own weights) run as model blocks: one block per row
-    blocked = R > 1 and len(set(models)) > 1
+    blocked = len(set(models)) > 1
     rxy = spec_lib.receptacle_xy(env.scene)
     logs: list[list[RolloutLog]] = [[] for _ in range(R)]
     seconds, nan_resets, full_ticks, kept, kept_rows = 0.0, [0] * R, [0] * R, [], []

@@ -339,14 +339,13 @@ def train(cfg: config_lib.RunConfig, data_dir: Optional[str | Path], run_dir: st
         raise ConfigError("variants: a source that follows the policy (DAgger) trains one model at a time")
     spec = src.spec()
     B.check_shapes(spec, mcfg)
-    switches = None
+    switches, policy_cfg = None, cfg.policy
     if multi:
         from arms_jax.policy import Switches, canonical_config
         # one Policy for all (the switched fields at their defaults), each model's ablations as data
-        tables = B.make_tables(src.vocab, canonical_config(cfg.policy), mcfg, B.num_slots_of(spec))
         switches = step_lib.stack_states([Switches.of(m.cfg.policy) for m in models])
-    else:
-        tables = B.make_tables(src.vocab, cfg.policy, mcfg, B.num_slots_of(spec))
+        policy_cfg = canonical_config(cfg.policy)
+    tables = B.make_tables(src.vocab, policy_cfg, mcfg, B.num_slots_of(spec))
 
     opt = step_lib.make_optimizer(tcfg)
     # The policy's params tree, its action quantiles set from the dataset (frozen: train.batch.FROZEN);
@@ -391,10 +390,11 @@ def train(cfg: config_lib.RunConfig, data_dir: Optional[str | Path], run_dir: st
 
     def save(step: int) -> Path:
         paths = []
+        common = {"rng": jax.random.PRNGKey(tcfg.seed)}
+        if hasattr(src, "checkpoint_tree"):
+            common["source"] = src.checkpoint_tree()       # the source's state, once for every model
         for i, m in enumerate(models):
-            trees = {"state": model_state(i), "rng": jax.random.PRNGKey(tcfg.seed)}
-            if hasattr(src, "checkpoint_tree"):
-                trees["source"] = src.checkpoint_tree()
+            trees = {"state": model_state(i), **common}
             paths.append(checkpoint.save(m.ckpt_dir, step, trees, config=config_lib.to_dict(m.cfg),
                                          norm_stats=stats_json, fingerprint=src.fingerprint,
                                          keep=tcfg.keep_checkpoints))
