@@ -339,12 +339,7 @@ def train(cfg: config_lib.RunConfig, data_dir: Optional[str | Path], run_dir: st
         raise ConfigError("variants: a source that follows the policy (DAgger) trains one model at a time")
     spec = src.spec()
     B.check_shapes(spec, mcfg)
-    switches, policy_cfg = None, cfg.policy
-    if multi:
-        from arms_jax.policy import Switches, canonical_config
-        # one Policy for all (the switched fields at their defaults), each model's ablations as data
-        switches = step_lib.stack_states([Switches.of(m.cfg.policy) for m in models])
-        policy_cfg = canonical_config(cfg.policy)
+    switches, policy_cfg = step_lib.model_axis([m.cfg.policy for m in models]) if multi else (None, cfg.policy)
     tables = B.make_tables(src.vocab, policy_cfg, mcfg, B.num_slots_of(spec))
 
     opt = step_lib.make_optimizer(tcfg)

@@ -38,7 +38,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from arms_jax.plumbing import mesh as mesh_lib
 from arms_jax.plumbing.errors import ConfigError
-from arms_jax.policy import Switches
+from arms_jax.policy import Switches, canonical_config
 from models.config import ModelConfig
 from train import augment
 from train import batch as B
@@ -130,6 +130,12 @@ def make_optimizer(tcfg: Any) -> optim.Optimizer:
 def stack_states(states: list) -> Any:
     """Several models' TrainStates (or any same-shaped trees) -> one tree with a leading model axis."""
     return jax.tree.map(lambda *xs: jnp.stack(xs), *states)
+
+
+def model_axis(policies: list) -> tuple[Switches, Any]:
+    """Several models trained at once as one Policy: their PolicyConfigs [M] -> (Switches [M], the
+    canonical config with the switched fields at their defaults). Each model's ablations become data."""
+    return stack_states([Switches.of(pc) for pc in policies]), canonical_config(policies[0])
 
 
 def unstack_state(state: Any, i: int) -> Any:

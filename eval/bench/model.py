@@ -158,18 +158,6 @@ def attention_list(text: str) -> list[str]:
     return names
 
 
-def batch_list(text) -> list[int]:
-    """--batch "32,64" -> [32, 64] (ConfigError unless every entry is an integer >= 1)."""
-    from arms_jax.plumbing.errors import ConfigError
-    try:
-        out = [int(b) for b in str(text).split(",") if b.strip()]
-    except ValueError:
-        out = []
-    if not out or min(out) < 1:
-        raise ConfigError(f"--batch: expected a comma list of integers >= 1, got {text!r}")
-    return out
-
-
 def _or_oom(fn, ident: dict) -> dict:
     """fn()'s row, or `ident` + {"error": ...} when the device runs out of memory (the other rows go on)."""
     try:
@@ -280,7 +268,7 @@ def bench_latency(cfg, text_len, steps, repeats, warmup, peak):
 
 
 def run(args: argparse.Namespace) -> int:
-    from eval.bench.common import write_results
+    from eval.bench.common import int_list, write_results
     from models.config import PRESETS
 
     from arms_jax.plumbing.errors import ConfigError, did_you_mean
@@ -294,7 +282,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--repeats: expected >= 1, got {args.repeats}")
     from arms_jax.plumbing.sections import check_section
     attns = attention_list(args.attention)
-    batches = batch_list(args.batch)
+    batches = int_list(args.batch, "--batch")
     check_remat_policy(args.remat_policy)
 
     def configs(names):

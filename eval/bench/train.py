@@ -135,15 +135,12 @@ def bench_preset(name: str, args, batch_size=None, attention: str = "auto", mode
                                 "model.attention_impl": attention})
     check_attention_here(cfg.model)
     batch, vocab = synthetic_batch(cfg, bs)
-    switches = None
-    if models > 1:   # as arms train --rows: one Policy, each model's switches as data
-        from arms_jax.policy import Switches, canonical_config
+    switches, policy_cfg = None, cfg.policy
+    if models > 1:   # as arms train --rows: the paper's rows' switches in turn
         from eval import row_runs
         pcs = [pc for pc, _ in row_runs.plan(row_runs.ROW_SETS["paper"], cfg.policy).values()]
-        switches = step_lib.stack_states([Switches.of(pcs[i % len(pcs)]) for i in range(models)])
-        tables = B.make_tables(vocab, canonical_config(cfg.policy), cfg.model, NUM_SLOTS)
-    else:
-        tables = B.make_tables(vocab, cfg.policy, cfg.model, NUM_SLOTS)
+        switches, policy_cfg = step_lib.model_axis([pcs[i % len(pcs)] for i in range(models)])
+    tables = B.make_tables(vocab, policy_cfg, cfg.model, NUM_SLOTS)
     mesh = mesh_lib.make_mesh(args.fsdp)
     opt = step_lib.make_optimizer(cfg.train)
     stats = {k: normalize.NormStats(*(np.full(14, v, np.float32) for v in (0.0, 1.0, -1.0, 1.0)))
@@ -194,7 +191,7 @@ def run(args: argparse.Namespace) -> int:
     from arms_jax import config
     from arms_jax.plumbing import compile_cache
 
-    from eval.bench.common import write_results
+    from eval.bench.common import int_list, write_results
     from eval.bench.model import add_speedups, attention_list, check_attention_here, check_remat_policy
     attns = attention_list(args.attention)
     check_remat_policy(args.remat_policy)
@@ -205,13 +202,7 @@ def run(args: argparse.Namespace) -> int:
             check_attention_here(config.override(config.preset(item.partition(":")[0]),
                                                  {"model.attention_impl": a}).model)
     compile_cache.enable()
-    try:
-        counts = [int(x) for x in args.models.split(",") if x.strip()]
-    except ValueError:
-        counts = []
-    if not counts or min(counts) < 1:
-        from arms_jax.plumbing.errors import ConfigError
-        raise ConfigError(f"--models: expected comma-separated ints >= 1, got {args.models!r}")
+    counts = int_list(args.models, "--models")
     rows = []
     for item in items:
         name, _, bs = item.partition(":")
