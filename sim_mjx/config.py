@@ -76,11 +76,21 @@ class StreamConfig:
     ticks: ticks per episode (50 Hz); skill_ticks: the ticks one pick-and-place
     takes, by which the composer spaces its events (the stream families need
     ticks >= 5 * skill_ticks); instructions: a template file replacing
-    sim_mjx/data/instructions.json (same keys).
+    sim_mjx/data/instructions.json (same keys); family_weights: how many of
+    every sum(family_weights) consecutive stream numbers are of family A, B,
+    C, D (`train.build.stream_family`; (1, 1, 1, 1) = the families in turn, e.g.
+    (1, 2, 1, 2) stages twice as many recall and overload streams).
     """
     ticks: int = ranged(1300, lo=1)
     skill_ticks: int = ranged(260, lo=1)
     instructions: Optional[str] = None
+    family_weights: tuple[int, ...] = (1, 1, 1, 1)
+
+    def validate(self) -> None:
+        w = self.family_weights
+        if len(w) != 4 or any(not 0 <= x <= 16 for x in w) or sum(w) < 1:
+            raise ConfigError(f"stream.family_weights: expected 4 integers in 0..16 (families A, B, C, D), "
+                              f"not all 0; got {tuple(w)}")
 
 
 PRESETS: dict[str, SimConfig] = {

@@ -91,3 +91,31 @@ def test_build_end_to_end_and_resume(tmp_path):
     other = config.override(cfg, {"stream.skill_ticks": "25"})
     with pytest.raises(DataError, match="stream.skill_ticks"):
         build.build(tmp_path, other, streams_n=3, batch=2, progress=False)
+
+
+def test_family_weights_set_the_families_of_stream_numbers():
+    assert [build.stream_family(i) for i in range(12)] == [i % 4 for i in range(12)]   # default: in turn
+    assert build.family_cycle((1, 2, 1, 2)) == (0, 1, 2, 3, 1, 3)
+    assert build.family_cycle((0, 1, 0, 3)) == (1, 3, 3, 3)
+    w = (2, 3, 0, 1)
+    counts = np.bincount([build.stream_family(i, w) for i in range(60)], minlength=4)
+    np.testing.assert_array_equal(counts, np.asarray(w) * 10)
+    progs = jax.tree.map(np.asarray, build.programs_for(list(range(6)), 3, COMP, (1, 2, 1, 2)))
+    np.testing.assert_array_equal(progs.family, [0, 1, 2, 3, 1, 3])
+    cfg = config.to_dict(config.preset("tiny"))
+    rec, os = _fake_rollout(0)
+    prog = jax.tree.map(lambda x: x[4], progs)
+    assert build.to_record(4, 3, prog, rec, os, cfg).meta["family"] == "B"   # read from the program
+
+
+def test_family_weights_are_checked_and_part_of_the_live_fingerprint():
+    from arms_jax.plumbing.errors import ConfigError
+    from train import live
+    base = config.preset("tiny")
+    for bad in ("1,2,1", "0,0,0,0", "1,-1,1,1", "1,17,1,1"):
+        with pytest.raises(ConfigError, match="stream.family_weights"):
+            config.override(base, {"stream.family_weights": bad})
+    weighted = config.override(base, {"stream.family_weights": "1,2,1,2"})
+    assert weighted.stream.family_weights == (1, 2, 1, 2)
+    assert live.fingerprint(weighted) != live.fingerprint(base)
+    assert live.fingerprint(config.override(base, {"stream.family_weights": "1,1,1,1"})) == live.fingerprint(base)

@@ -47,9 +47,20 @@ def stream_id(i: int) -> str:
     return f"s{i:06d}"
 
 
-def stream_family(i: int) -> int:
-    """Families cycle A, B, C, D over stream numbers."""
-    return i % len(streams.FAMILIES)
+EVEN = (1, 1, 1, 1)   # stream.family_weights' default: A, B, C, D in turn
+
+
+def family_cycle(weights: tuple[int, ...] = EVEN) -> tuple[int, ...]:
+    """The repeating order of families over stream numbers: round r lists (in A..D order) every
+    family with weight > r, so (1, 1, 1, 1) -> A B C D and (1, 2, 1, 2) -> A B C D B D (any run of
+    consecutive numbers, e.g. one live pool, holds the families close to their weights)."""
+    return tuple(f for r in range(max(weights)) for f, w in enumerate(weights) if w > r)
+
+
+def stream_family(i: int, weights: tuple[int, ...] = EVEN) -> int:
+    """The family (index into streams.FAMILIES) of stream number i under `stream.family_weights`."""
+    cycle = family_cycle(weights)
+    return cycle[i % len(cycle)]
 
 
 def stream_key(seed: int, i: int) -> jax.Array:
@@ -106,9 +117,10 @@ def composer(env: DualArmEnv, stream_cfg) -> streams.Composer:
     return comp
 
 
-def programs_for(ids: list[int], seed: int, comp: streams.Composer) -> streams.StreamProgram:
-    """Batched programs [B] of the given stream numbers."""
-    return _compose_batch(ids, seed, stream_key, stream_family, streams.compose, comp)
+def programs_for(ids: list[int], seed: int, comp: streams.Composer,
+                 family_weights: tuple[int, ...] = EVEN) -> streams.StreamProgram:
+    """Batched programs [B] of the given stream numbers (families by `stream_family`)."""
+    return _compose_batch(ids, seed, stream_key, lambda i: stream_family(i, family_weights), streams.compose, comp)
 
 
 def _instructions(program: streams.StreamProgram, split: str, path: Optional[str]) -> list[dict[str, Any]]:
@@ -127,7 +139,7 @@ def to_record(i: int, seed: int, program, rec: oracle.TickRecord, final_os: orac
               run_config: dict, split_templates: str = "train", instructions_path: Optional[str] = None,
               split: str = "train") -> mcap_io.StreamRecord:
     """One env's rollout (host numpy arrays, leading axis T) as a StreamRecord."""
-    meta = {"stream_id": stream_id(i), "family": streams.FAMILIES[stream_family(i)], "seed": int(seed),
+    meta = {"stream_id": stream_id(i), "family": streams.FAMILIES[int(np.asarray(program.family))], "seed": int(seed),
             "index": int(i), "split": split, "templates": split_templates}
     return _record(meta, program, rec, final_os, run_config,
                    _instructions(program, split_templates, instructions_path))
@@ -190,7 +202,7 @@ class Builder:
         cuts windows from it without a host round trip); True returns numpy, one transfer per chunk.
         """
         pad = ids + [ids[0]] * (self.batch - len(ids))
-        progs = programs_for(pad, seed, self.comp)
+        progs = programs_for(pad, seed, self.comp, self.cfg.stream.family_weights)
         keys = jnp.stack([jax.random.fold_in(stream_key(seed, i), 1) for i in pad])
         recs, os = self._roll(progs, keys, self.comp.length, len(ids), on_chunk, to_host)
         return (jax.tree.map(np.asarray, progs) if to_host else progs), recs, os

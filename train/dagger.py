@@ -433,7 +433,7 @@ class DaggerSource:
             for b0 in range(0, len(ids), B):
                 part = ids[b0:b0 + B]
                 pad = part + [part[0]] * (min(B, len(ids)) - len(part))   # one compiled batch size
-                progs = build.programs_for(pad, tc.seed, self.comp)
+                progs = build.programs_for(pad, tc.seed, self.comp, self.cfg.stream.family_weights)
                 key = jax.random.fold_in(build.stream_key(tc.seed, pad[0]), 1)
                 out = rollout_relabel(self.env, self.policy, params, progs, key, T, self.cfg.policy.instr_len,
                                       "train", on_chunk=pb.update, run_fns=self._fns)

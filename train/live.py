@@ -243,7 +243,10 @@ def fingerprint(cfg, kind: str = "live") -> str:
     fields = ("horizon", "frames", "frame_stride", "max_instructions", "instr_len", "history", "live_streams")
     if cfg.data.live_val_fraction:   # listed only when set: fingerprints of runs without it stay as they were
         fields += ("live_val_fraction",)
-    d = {"kind": kind, "sim": dataclasses.asdict(cfg.sim), "stream": dataclasses.asdict(cfg.stream),
+    stream = dataclasses.asdict(cfg.stream)
+    if tuple(stream["family_weights"]) == build.EVEN:   # as live_val_fraction: default runs keep their fingerprint
+        del stream["family_weights"]
+    d = {"kind": kind, "sim": dataclasses.asdict(cfg.sim), "stream": stream,
          "data": {k: getattr(cfg.data, k) for k in fields},
          "seed": cfg.train.seed, "oracle": repr(oracle.OracleConfig())}
     return f"{kind}-" + hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
