@@ -280,13 +280,14 @@ def test_live_validation_holds_out_the_last_streams_of_each_pool(fake, monkeypat
     for a, b in zip(jax.tree.leaves(val1), jax.tree.leaves(resumed.val_batches(32, 2))):
         np.testing.assert_array_equal(a, b)
     assert calls2 == [[4, 5, 6, 7]]
-    # the fraction is part of the data's identity only when set
+    # the fraction (and stream.family_weights) are part of the data's identity only when set
     import dataclasses
     import hashlib
     import json
     base = tiny_cfg(**{**LIVE, "data.live_streams": str(NSTREAMS)})     # the same config, fraction 0
     assert live.fingerprint(base) != resumed.fingerprint
-    old = {"kind": "live", "sim": dataclasses.asdict(base.sim), "stream": dataclasses.asdict(base.stream),
+    stream = {k: v for k, v in dataclasses.asdict(base.stream).items() if k != "family_weights"}  # as before it
+    old = {"kind": "live", "sim": dataclasses.asdict(base.sim), "stream": stream,
            "data": {k: getattr(base.data, k) for k in ("horizon", "frames", "frame_stride", "max_instructions",
                                                        "instr_len", "history", "live_streams")},
            "seed": base.train.seed, "oracle": repr(oracle.OracleConfig())}
