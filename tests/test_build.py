@@ -1,6 +1,8 @@
 """Dataset build: oracle rollouts -> MCAP shards with every label; resume; loader alignment."""
 from __future__ import annotations
 
+import hashlib
+
 import jax
 import numpy as np
 import pytest
@@ -119,3 +121,34 @@ def test_family_weights_are_checked_and_part_of_the_live_fingerprint():
     assert weighted.stream.family_weights == (1, 2, 1, 2)
     assert live.fingerprint(weighted) != live.fingerprint(base)
     assert live.fingerprint(config.override(base, {"stream.family_weights": "1,1,1,1"})) == live.fingerprint(base)
+
+
+@pytest.mark.parametrize("processes", [0, 2])
+def test_shard_writer_writes_what_write_stream_writes(tmp_path, processes):
+    """Shards written in processes are byte-identical to the inline writes, every one reported once;
+    a write that cannot happen raises DataError naming the shard."""
+    cfg = config.to_dict(config.preset("tiny"))
+    recs = []
+    for i in range(5):
+        prog = jax.tree.map(np.asarray, streams.compose(build.stream_key(0, i), build.stream_family(i), COMP))
+        rec, os = _fake_rollout(i)
+        recs.append(build.to_record(i, 0, prog, rec, os, cfg))
+    want = {}
+    for i, r in enumerate(recs):
+        want[f"s{i}.mcap"] = mcap_io.write_stream(tmp_path / "ref" / f"s{i}.mcap", r)["sha256"]
+    got = {}
+    out = tmp_path / "out"
+    with build.ShardWriter(processes, max_pending=2, on_written=lambda p, o: got.setdefault(p.name, o["sha256"])) as w:
+        for i, r in enumerate(recs):
+            w.submit(out / f"s{i}.mcap", r)
+            assert len(w._pending) <= 2
+        w.drain()
+    assert got == want
+    for name, sha in want.items():
+        assert hashlib.sha256((out / name).read_bytes()).hexdigest() == sha
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    with pytest.raises(DataError, match="a_file/s0.mcap: writing the shard failed"):
+        with build.ShardWriter(processes) as w:
+            w.submit(blocker / "s0.mcap", recs[0])
+            w.drain()

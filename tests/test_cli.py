@@ -101,3 +101,14 @@ def test_bench_bad_flag_is_one_line_naming_it(capsys):
     assert main(["model", "--mode", "train", "--presets", "tiny", "--batch", "2,x"]) == 1
     err = capsys.readouterr().err
     assert "--batch" in err and "'2,x'" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("flags, named", [(["--write-processes", "0,-1"], "--write-processes"),
+                                          (["--parts", "write,upload"], "--parts"),
+                                          (["--set", "sim.num_slots"], "--set"),
+                                          (["--batch", "0"], "--batch")])
+def test_bench_build_bad_flags_are_named(capsys, flags, named):
+    from eval.bench import main
+    assert main(["build", *flags]) == 1
+    err = capsys.readouterr().err
+    assert named in err and "Traceback" not in err

@@ -1,13 +1,17 @@
 """`arms data build`: the ARMS dataset from batched oracle rollouts of staged streams.
 
-Each stream is one staged episode (family A, B, C, D in turn) composed by
+Each stream is one staged episode (families A, B, C, D in turn, or weighted by
+`stream.family_weights`) composed by
 `sim_mjx.streams`, acted in by the oracle (`sim_mjx.oracle`) with the head
 camera on, and written as one MCAP shard with every module's labels. Stream
 `i` is a pure function of (seed, i): its program and reset key are folded
 from the seed, so a batch's composition never changes what a stream holds,
 and an interrupted build resumes by writing only the shards that are not
 already complete. Instruction text uses the `train` paraphrases; the held-out
-paraphrases are kept for evaluation.
+paraphrases are kept for evaluation. Encoding a shard (JPEG frames, some
+20 K MCAP messages) is host Python, about 1.4 s per 1300-tick stream, so with
+`data.write_processes` N > 0 (`ShardWriter`) N processes encode and write the
+shards of one batch while the next batch is generated.
 
 Skill demonstrations (`sim_mjx.skill_demos`, `--skills N`) are built the same
 way into the same folder: demo `i` (id `k<i>`, skill `SKILLS[i % 6]`) is a pure
@@ -18,9 +22,12 @@ arm, distractors untouched).
 """
 from __future__ import annotations
 
+import collections
+import concurrent.futures as cf
 import dataclasses
 import functools
 import json
+import multiprocessing
 import time
 from pathlib import Path
 from typing import Any, Optional
@@ -236,6 +243,68 @@ class Builder:
         return recs, move(os)
 
 
+class ShardWriter:
+    """Writes StreamRecords as MCAP shards (`mcap_io.write_stream`, atomic): inline with
+    `processes` = 0, else in that many spawned processes, `submit` returning at once until
+    `max_pending` shards are in flight (then it waits for the oldest), so host memory stays bounded.
+    A failed write raises DataError naming the shard at the next `submit` / `drain`.
+
+        with ShardWriter(4, jpeg_quality=90, max_pending=256) as w:
+            w.submit(path, record)      # ... one per stream
+            w.drain()                   # every shard on disk
+    """
+
+    def __init__(self, processes: int, *, jpeg_quality: int = 90, max_pending: int = 1, on_written=None):
+        self.jpeg_quality, self.on_written = jpeg_quality, on_written
+        self.max_pending = max(1, max_pending)
+        # spawn, not fork: the parent holds JAX's threads, which fork does not copy safely
+        self._pool = (cf.ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("spawn"))
+                      if processes else None)
+        self._pending: collections.deque = collections.deque()   # (path, future), oldest first
+
+    def submit(self, path: Path, rec: mcap_io.StreamRecord) -> None:
+        if self._pool is None:
+            try:
+                out = mcap_io.write_stream(path, rec, jpeg_quality=self.jpeg_quality)
+            except OSError as e:
+                raise DataError(f"{path}: writing the shard failed: {type(e).__name__}: {e}") from e
+            self._done(path, out)
+            return
+        while len(self._pending) >= self.max_pending:
+            self._wait_oldest()
+        self._pending.append((path, self._pool.submit(mcap_io.write_stream, path, rec,
+                                                      jpeg_quality=self.jpeg_quality)))
+
+    def drain(self) -> None:
+        """Wait until every submitted shard is written."""
+        while self._pending:
+            self._wait_oldest()
+
+    def _wait_oldest(self) -> None:
+        path, fut = self._pending.popleft()
+        try:
+            out = fut.result()
+        except Exception as e:  # noqa: BLE001 -- re-raised with the shard named
+            raise DataError(f"{path}: writing the shard failed: {type(e).__name__}: {e}") from e
+        self._done(path, out)
+
+    def _done(self, path: Path, out: dict) -> None:
+        if self.on_written:
+            self.on_written(path, out)
+
+    def close(self) -> None:
+        """Stop the processes; shards not yet written are cancelled (a rebuild writes them)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def __enter__(self) -> "ShardWriter":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
 def _todo(out: Path, ids: list[str]) -> list[int]:
     """Positions in `ids` whose shard is not complete in `out` (a damaged shard is deleted, to be rebuilt)."""
     todo = []
@@ -296,7 +365,13 @@ def build(out_dir: str | Path, cfg, *, streams_n: int = 0, skills_n: int = 0, ba
                 (skill_todo, builder.rollout_skills, skill_id,
                  lambda i, demo, rec, os: to_skill_record(i, seed, demo, rec, os, run_config, "train",
                                                           skill_instructions, splits[skill_id(i)])))
-        with bar(total=total, desc="arms data build", unit="tick", disable=None if progress else True) as pb:
+        quiet = None if progress else True
+        procs = cfg.data.write_processes
+        with bar(total=total, desc="arms data build", unit="tick", disable=quiet) as pb, \
+                bar(total=len(todo) + len(skill_todo), desc="shards written", unit="shard",
+                    disable=True if quiet or not procs else None, position=1) as wb, \
+                ShardWriter(procs, jpeg_quality=cfg.data.jpeg_quality, max_pending=builder.batch,
+                            on_written=lambda *_: wb.update()) as writer:
             for numbers, rollout, id_of, record in jobs:
                 for b0 in range(0, len(numbers), builder.batch):
                     part = numbers[b0:b0 + builder.batch]
@@ -304,12 +379,13 @@ def build(out_dir: str | Path, cfg, *, streams_n: int = 0, skills_n: int = 0, ba
                     for j, i in enumerate(part):
                         take = lambda x: x[j]  # noqa: E731
                         rec = record(i, *(jax.tree.map(take, t) for t in (programs, recs, os)))
-                        mcap_io.write_stream(ds.shard_path(out, id_of(i)), rec, jpeg_quality=cfg.data.jpeg_quality)
+                        writer.submit(ds.shard_path(out, id_of(i)), rec)
                         ticks += rec.ticks
                         if "skill" in rec.meta:
                             tally = success.setdefault(rec.meta["skill"], [0, 0])
                             tally[0] += int(rec.meta["outcome"]["success"])
                             tally[1] += 1
+            writer.drain()
     wall = time.perf_counter() - t0
     index = ds.build_index(out, seed=cfg.data.split_seed, val_fraction=cfg.data.val_fraction)
     built = len(todo) + len(skill_todo)

@@ -32,6 +32,9 @@ class DataConfig:
     worker_kind: str = one_of("thread", ("thread", "process"))
     prefetch: int = ranged(4, lo=1)                      # batches decoded ahead
     read_processes: int = ranged(0, lo=0)                # shards read + parsed in this many processes (0: one thread)
+    # `arms data build`: shards encoded + written in this many processes while the next batch is
+    # generated (0: in the build's thread, each after its batch; train.build.ShardWriter)
+    write_processes: int = ranged(0, lo=0)
     strict: bool = False                                 # a bad shard fails the run instead of being skipped
     # Normalisation statistics (train/normalize.py): rows kept for exact quantiles.
     norm_reservoir: int = ranged(100_000, lo=1)
@@ -161,9 +164,14 @@ DATA_PRESETS: dict[str, DataConfig] = {
     "tiny": DataConfig(streams=8, horizon=10, shuffle_buffer=256, resident_streams=4, workers=1),
     # GPU-sized runs read shards in 4 processes: one thread parses ~600 samples/s of 128-sample
     # visits, half what `small` trains at on one H100 (docs/BENCHMARKS.md "Data loader"); live runs
-    # validate on held-out streams of each pool (a separate validation pool cost as much as a training pool)
-    "small": DataConfig(streams=200, decision_fraction=0.25, read_processes=4, live_val_fraction=0.125),
-    "compact": DataConfig(streams=200, decision_fraction=0.25, read_processes=4, live_val_fraction=0.125),
-    "base": DataConfig(streams=1000, decision_fraction=0.25, read_processes=4, live_val_fraction=0.125),
-    "pi05": DataConfig(streams=1000, decision_fraction=0.25, read_processes=4, live_val_fraction=0.125),
+    # validate on held-out streams of each pool (a separate validation pool cost as much as a training pool);
+    # `arms data build` encodes shards in 8 processes (one encodes ~900 stream-ticks/s, the GPU generates ~10 K)
+    "small": DataConfig(streams=200, decision_fraction=0.25, read_processes=4, live_val_fraction=0.125,
+                        write_processes=8),
+    "compact": DataConfig(streams=200, decision_fraction=0.25, read_processes=4, live_val_fraction=0.125,
+                          write_processes=8),
+    "base": DataConfig(streams=1000, decision_fraction=0.25, read_processes=4, live_val_fraction=0.125,
+                       write_processes=8),
+    "pi05": DataConfig(streams=1000, decision_fraction=0.25, read_processes=4, live_val_fraction=0.125,
+                       write_processes=8),
 }

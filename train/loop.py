@@ -80,7 +80,7 @@ VAL_SEED = 12345       # the validation loader's fixed seed
 # Fields that may change between a run and its resumption (they do not change what a step computes).
 RESUMABLE_CHANGES = ("train.steps", "train.eval_every", "train.eval_batches", "train.log_every",
                      "train.checkpoint_every", "train.keep_checkpoints", "train.nan_patience",
-                     "data.workers", "data.worker_kind", "data.prefetch")
+                     "data.workers", "data.worker_kind", "data.prefetch", "data.write_processes")
 
 
 class NonFiniteLossError(ArmsError):
