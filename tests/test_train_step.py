@@ -157,3 +157,25 @@ def test_compact_training_state_travels_beside_the_wheels():
     nbytes = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(jax.eval_shape(fresh)))
     n_params = sum(x.size for x in jax.tree.leaves(jax.eval_shape(lambda: pol.init_params(jax.random.PRNGKey(0)))))
     assert 15 * n_params < nbytes < 40e6, (n_params, nbytes)
+
+
+def test_compile_ahead_leaves_the_first_step_nothing_to_compile(data):
+    """train.step.compile_ahead's executable is the one the first real call (committed arrays) uses:
+    no compile request (persistent cache or backend) happens during that call."""
+    from jax import monitoring
+    from jax._src import dispatch
+    steps, state, norm, batches = setup(data, jax.devices()[:1], 1, 4)
+    with Loader(data, tiny_cfg().data, batch_size=4, seed=3) as loader:
+        spec = loader.spec()
+    shardings = step_lib.state_shardings(state, steps.mesh)
+    step_lib.compile_ahead(steps, state, shardings, spec).result()   # raises if it could not compile
+    seen, on = [], [True]
+    monitoring.register_event_listener(lambda name, **kw: on[0] and seen.append(name))
+    monitoring.register_event_duration_secs_listener(
+        lambda name, secs, **kw: on[0] and name == dispatch.BACKEND_COMPILE_EVENT and seen.append(name))
+    try:
+        state, m = steps.train(state, step_lib.put_batch(batches[0], steps.mesh), norm)
+        assert np.isfinite(float(m["total"]))
+    finally:
+        on[0] = False
+    assert not [n for n in seen if "compil" in n], seen

@@ -351,6 +351,10 @@ def train(cfg: config_lib.RunConfig, data_dir: Optional[str | Path], run_dir: st
     shape = jax.eval_shape(fresh, unit)
     shardings = step_lib.state_shardings(shape, mesh)
     steps = step_lib.make_steps(mcfg, tcfg, tables, mesh, shape, switches=switches)
+    # On an accelerator the step compiles on host cores while the source computes its statistics (a
+    # live source: the oracle's compile, then pool 0 on the device). Not on a CPU: there both compete
+    # for the same cores (2-core host, cold cache: 150-219 s against 153-178 s without; BENCHMARKS.md).
+    ahead = step_lib.compile_ahead(steps, shape, shardings, spec) if jax.default_backend() != "cpu" else None
     last_ckpt: Optional[Path] = None
     if resume:
         one_shape = jax.eval_shape(one, unit)
@@ -437,6 +441,8 @@ def train(cfg: config_lib.RunConfig, data_dir: Optional[str | Path], run_dir: st
                 n_window[i] = 0
             t_window = time.perf_counter()
 
+    if ahead is not None:
+        ahead.exception()   # wait for it (its error, if any, is the first call's to raise): one compile, not two
     pending = None
     try:
         for u in range(start + 1, end + 1):

@@ -43,7 +43,7 @@ from models.config import ModelConfig
 from train import augment
 from train import batch as B
 from train import loss as loss_lib
-from train import optim
+from train import normalize, optim
 
 FSDP_MIN_BYTES = 4 * 2 ** 20
 AUGMENT_STREAM = 0x417567   # fold_in constant: the augmentation's key of a step
@@ -104,6 +104,34 @@ def put_norm(norm: dict, mesh: Mesh) -> dict:
     """NormStats (numpy) -> replicated float32 device arrays."""
     rep = mesh_lib.replicated(mesh)
     return {k: jax.device_put(jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), v), rep) for k, v in norm.items()}
+
+
+def compile_ahead(steps: "Steps", state_shape: Any, state_shardings: Any, spec: dict) -> Any:
+    """Compile `steps.train` for abstract inputs (the state's shapes + shardings, the source's batch
+    `spec()`, replicated NormStats of train.batch.NORM_KEYS) on a background thread; returns its Future.
+
+    The compile then overlaps what the caller does next, e.g. a live source's first pool (the
+    oracle's own compile and rollout; `train.loop` does this on accelerators only). The first real call, with
+    committed arrays of the same shapes and shardings, finds the executable. Anything that differs
+    only means that call compiles as it would have; so the Future's exception is for callers that
+    want it, not an error of the run."""
+    import concurrent.futures as cf
+    data, rep = mesh_lib.data_sharding(steps.mesh), mesh_lib.replicated(steps.mesh)
+
+    def abstract(tree, sharding):
+        return jax.tree.map(lambda sh: jax.ShapeDtypeStruct(sh[0], sh[1], sharding=sharding), tree,
+                            is_leaf=lambda x: isinstance(x, tuple) and len(x) == 2 and isinstance(x[0], tuple))
+
+    state = jax.tree.map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), state_shape,
+                         state_shardings)
+    batch = abstract(spec, data)
+    dim = {k: spec[k][0][-1] for k in B.NORM_KEYS}
+    norm = {k: normalize.NormStats(*(jax.ShapeDtypeStruct((dim[k],), jnp.float32, sharding=rep)
+                                     for _ in normalize.NormStats._fields)) for k in B.NORM_KEYS}
+    pool = cf.ThreadPoolExecutor(1, thread_name_prefix="arms-compile-ahead")
+    fut = pool.submit(lambda: steps.train.lower(state, batch, norm).compile())
+    pool.shutdown(wait=False)
+    return fut
 
 
 def _select(ok: jax.Array, new: Any, old: Any) -> Any:
