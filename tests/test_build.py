@@ -142,6 +142,7 @@ def test_shard_writer_writes_what_write_stream_writes(tmp_path, processes):
         for i, r in enumerate(recs):
             w.submit(out / f"s{i}.mcap", r)
             assert len(w._pending) <= 2
+            w.poll()
         w.drain()
     assert got == want
     for name, sha in want.items():

@@ -9,7 +9,7 @@ from the seed, so a batch's composition never changes what a stream holds,
 and an interrupted build resumes by writing only the shards that are not
 already complete. Instruction text uses the `train` paraphrases; the held-out
 paraphrases are kept for evaluation. Encoding a shard (JPEG frames, some
-20 K MCAP messages) is host Python, about 1.4 s per 1300-tick stream, so with
+20 K MCAP messages) is host Python, 0.5-1.5 s per 1300-tick stream, so with
 `data.write_processes` N > 0 (`ShardWriter`) N processes encode and write the
 shards of one batch while the next batch is generated.
 
@@ -247,7 +247,8 @@ class ShardWriter:
     """Writes StreamRecords as MCAP shards (`mcap_io.write_stream`, atomic): inline with
     `processes` = 0, else in that many spawned processes, `submit` returning at once until
     `max_pending` shards are in flight (then it waits for the oldest), so host memory stays bounded.
-    A failed write raises DataError naming the shard at the next `submit` / `drain`.
+    `on_written(path, {"path", "bytes", "sha256"})` is called in submission order from `submit`,
+    `poll` and `drain`; a failed write raises DataError naming the shard there.
 
         with ShardWriter(4, jpeg_quality=90, max_pending=256) as w:
             w.submit(path, record)      # ... one per stream
@@ -278,6 +279,11 @@ class ShardWriter:
     def drain(self) -> None:
         """Wait until every submitted shard is written."""
         while self._pending:
+            self._wait_oldest()
+
+    def poll(self) -> None:
+        """Report the shards written so far (in submission order) without waiting."""
+        while self._pending and self._pending[0][1].done():
             self._wait_oldest()
 
     def _wait_oldest(self) -> None:
@@ -375,7 +381,7 @@ def build(out_dir: str | Path, cfg, *, streams_n: int = 0, skills_n: int = 0, ba
             for numbers, rollout, id_of, record in jobs:
                 for b0 in range(0, len(numbers), builder.batch):
                     part = numbers[b0:b0 + builder.batch]
-                    programs, recs, os = rollout(part, seed, on_chunk=pb.update)
+                    programs, recs, os = rollout(part, seed, on_chunk=lambda n: (pb.update(n), writer.poll()))
                     for j, i in enumerate(part):
                         take = lambda x: x[j]  # noqa: E731
                         rec = record(i, *(jax.tree.map(take, t) for t in (programs, recs, os)))
