@@ -167,8 +167,9 @@ def test_compile_ahead_leaves_the_first_step_nothing_to_compile(data):
     steps, state, norm, batches = setup(data, jax.devices()[:1], 1, 4)
     with Loader(data, tiny_cfg().data, batch_size=4, seed=3) as loader:
         spec = loader.spec()
-    shardings = step_lib.state_shardings(state, steps.mesh)
-    step_lib.compile_ahead(steps, state, shardings, spec).result()   # raises if it could not compile
+    abstract = jax.tree.map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), state,
+                            step_lib.state_shardings(state, steps.mesh))
+    step_lib.compile_ahead(steps, abstract, spec).result()   # raises if it could not compile
     seen, on = [], [True]
     monitoring.register_event_listener(lambda name, **kw: on[0] and seen.append(name))
     monitoring.register_event_duration_secs_listener(

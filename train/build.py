@@ -57,6 +57,7 @@ def stream_id(i: int) -> str:
 EVEN = (1, 1, 1, 1)   # stream.family_weights' default: A, B, C, D in turn
 
 
+@functools.lru_cache(maxsize=16)
 def family_cycle(weights: tuple[int, ...] = EVEN) -> tuple[int, ...]:
     """The repeating order of families over stream numbers: round r lists (in A..D order) every
     family with weight > r, so (1, 1, 1, 1) -> A B C D and (1, 2, 1, 2) -> A B C D B D (any run of
@@ -243,6 +244,10 @@ class Builder:
         return recs, move(os)
 
 
+def _write_failed(path: Path, e: Exception) -> DataError:
+    return DataError(f"{path}: writing the shard failed: {type(e).__name__}: {e}")
+
+
 class ShardWriter:
     """Writes StreamRecords as MCAP shards (`mcap_io.write_stream`, atomic): inline with
     `processes` = 0, else in that many spawned processes, `submit` returning at once until
@@ -268,7 +273,7 @@ class ShardWriter:
             try:
                 out = mcap_io.write_stream(path, rec, jpeg_quality=self.jpeg_quality)
             except OSError as e:
-                raise DataError(f"{path}: writing the shard failed: {type(e).__name__}: {e}") from e
+                raise _write_failed(path, e) from e
             self._done(path, out)
             return
         while len(self._pending) >= self.max_pending:
@@ -291,7 +296,7 @@ class ShardWriter:
         try:
             out = fut.result()
         except Exception as e:  # noqa: BLE001 -- re-raised with the shard named
-            raise DataError(f"{path}: writing the shard failed: {type(e).__name__}: {e}") from e
+            raise _write_failed(path, e) from e
         self._done(path, out)
 
     def _done(self, path: Path, out: dict) -> None:

@@ -354,12 +354,12 @@ def train(cfg: config_lib.RunConfig, data_dir: Optional[str | Path], run_dir: st
     # On an accelerator the step compiles on host cores while the source computes its statistics (a
     # live source: the oracle's compile, then pool 0 on the device). Not on a CPU: there both compete
     # for the same cores (2-core host, cold cache: 150-219 s against 153-178 s without; BENCHMARKS.md).
-    ahead = step_lib.compile_ahead(steps, shape, shardings, spec) if jax.default_backend() != "cpu" else None
+    abstract = jax.tree.map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), shape, shardings)
+    ahead = step_lib.compile_ahead(steps, abstract, spec) if jax.default_backend() != "cpu" else None
     last_ckpt: Optional[Path] = None
     if resume:
         one_shape = jax.eval_shape(one, unit)
-        like = jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype), one_shape) if multi else \
-            jax.tree.map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), shape, shardings)
+        like = jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype), one_shape) if multi else abstract
         trees = {"state": like}
         if hasattr(src, "checkpoint_tree"):
             trees["source"] = jax.eval_shape(src.checkpoint_tree)

@@ -106,9 +106,10 @@ def put_norm(norm: dict, mesh: Mesh) -> dict:
     return {k: jax.device_put(jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), v), rep) for k, v in norm.items()}
 
 
-def compile_ahead(steps: "Steps", state_shape: Any, state_shardings: Any, spec: dict) -> Any:
-    """Compile `steps.train` for abstract inputs (the state's shapes + shardings, the source's batch
-    `spec()`, replicated NormStats of train.batch.NORM_KEYS) on a background thread; returns its Future.
+def compile_ahead(steps: "Steps", state: Any, spec: dict) -> Any:
+    """Compile `steps.train` for abstract inputs (`state`: the TrainState as ShapeDtypeStructs with
+    their shardings, the source's batch `spec()`, replicated NormStats of train.batch.NORM_KEYS) on a
+    background thread; returns its Future.
 
     The compile then overlaps what the caller does next, e.g. a live source's first pool (the
     oracle's own compile and rollout; `train.loop` does this on accelerators only). The first real call, with
@@ -122,8 +123,6 @@ def compile_ahead(steps: "Steps", state_shape: Any, state_shardings: Any, spec: 
         return jax.tree.map(lambda sh: jax.ShapeDtypeStruct(sh[0], sh[1], sharding=sharding), tree,
                             is_leaf=lambda x: isinstance(x, tuple) and len(x) == 2 and isinstance(x[0], tuple))
 
-    state = jax.tree.map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), state_shape,
-                         state_shardings)
     batch = abstract(spec, data)
     dim = {k: spec[k][0][-1] for k in B.NORM_KEYS}
     norm = {k: normalize.NormStats(*(jax.ShapeDtypeStruct((dim[k],), jnp.float32, sharding=rep)

@@ -37,12 +37,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _options(args) -> tuple[list[int], list[str]]:
     from arms_jax.plumbing.errors import ConfigError
-    try:
-        procs = [int(x) for x in args.write_processes.split(",") if x.strip()]
-    except ValueError:
-        procs = []
-    if not procs or min(procs) < 0:
-        raise ConfigError(f"--write-processes: expected a comma list of integers >= 0, got {args.write_processes!r}")
+    from eval.bench.common import int_list
+    procs = int_list(args.write_processes, "--write-processes", least=0)
     parts = [x.strip() for x in args.parts.split(",") if x.strip()]
     bad = [x for x in parts if x not in PARTS]
     if bad or not parts:
@@ -62,13 +58,14 @@ def run(args: argparse.Namespace) -> int:
     from train import build
 
     procs, parts = _options(args)
-    pairs = {}
-    for item in args.set:
-        if "=" not in item:
-            raise ConfigError(f"--set: expected KEY=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
-        pairs[k] = v
-    cfg = config.override(config.preset(args.preset), pairs)
+    bad = [item for item in args.set if "=" not in item]
+    if bad:
+        raise ConfigError(f"--set: expected KEY=VALUE, got {bad[0]!r}")
+    try:   # the arms commands' override parser and checks, keys named as `--set` gave them
+        pairs = config.parse_override_args([f"--{item}" for item in args.set])
+        cfg = config.override(config.preset(args.preset), pairs)
+    except ConfigError as e:
+        raise ConfigError(f"--set: {e}") from e
     rows = []
     T = cfg.stream.ticks
     rec_shape = f"{T} ticks, {cfg.sim.camera_height}x{cfg.sim.camera_width} camera, {cfg.sim.num_slots} slots"

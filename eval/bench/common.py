@@ -9,16 +9,16 @@ from typing import Any, Callable, Sequence
 from arms_jax.plumbing.metrics_log import JsonlWriter
 
 
-def int_list(text, flag: str) -> list[int]:
+def int_list(text, flag: str, least: int = 1) -> list[int]:
     """A comma list flag, e.g. --batch "32,64" -> [32, 64] (ConfigError naming `flag` unless every
-    entry is an integer >= 1)."""
+    entry is an integer >= `least`)."""
     from arms_jax.plumbing.errors import ConfigError
     try:
         out = [int(b) for b in str(text).split(",") if b.strip()]
     except ValueError:
         out = []
-    if not out or min(out) < 1:
-        raise ConfigError(f"{flag}: expected a comma list of integers >= 1, got {text!r}")
+    if not out or min(out) < least:
+        raise ConfigError(f"{flag}: expected a comma list of integers >= {least}, got {text!r}")
     return out
 
 
