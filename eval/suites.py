@@ -38,15 +38,20 @@ def slug(name: str) -> str:
 
 
 def load_policy_params(ckpt: str | Path, policy) -> tuple[dict, list[str]]:
-    """Policy params from a training run directory (RUN/checkpoints) or a checkpoint root.
+    """Policy params from a training run directory (RUN/checkpoints), a checkpoint root, or an
+    `arms export --format safetensors` directory (model.safetensors: the weights alone, no optimizer).
 
     Returns (params, notes): the trained model tree, plus the policy's decision heads and
     action quantiles when the checkpoint holds them (else freshly initialised, said in notes).
     """
     import jax
 
-    from arms_jax import checkpoint
+    from arms_jax import checkpoint, export
     root = Path(ckpt)
+    if (root / export.WEIGHTS).is_file():
+        like = jax.eval_shape(policy.init_params, jax.random.PRNGKey(0))
+        params, _ = export.load_safetensors(root, like=like)
+        return jax.tree.map(jax.numpy.asarray, params), [f"export {root / export.WEIGHTS}"]
     if (root / "checkpoints").is_dir():
         root = root / "checkpoints"
     ck = checkpoint.restore(root)

@@ -139,5 +139,20 @@ def test_cli_trains_rows_and_eval_finds_their_models(data, tmp_path):
     assert main == str(out / "arms")
     assert own == {"SwitchVLA": str(out / "switchvla"), "w/o memory module": str(out / "switchvla")}
     assert row_runs.resolve(out, ["ARMS", "MemoryVLA"]) == (str(out / "arms"), {})
+    # exported without the optimizer, the folder still resolves, and every model reads back bit-exact
+    slim = tmp_path / "slim"
+    assert arms_main(["export", str(out), "--format", "safetensors", "--out", str(slim)]) == 0
+    assert row_runs.resolve(slim, None) == (str(slim / "arms"), {r: str(slim / "switchvla") for r in own})
+    from arms_jax import config as config_lib
+    from arms_jax.policy import Policy
+    from eval.suites import load_policy_params
+    cfg = config_lib.load(out / "switchvla" / "config.json")
+    policy = Policy(dataclasses.replace(cfg.policy, executor="flow"), cfg.model, 8)  # params need no scene
+    for name in ("arms", "switchvla"):
+        (a, notes_a), (b, notes_b) = (load_policy_params(out / name, policy), load_policy_params(slim / name, policy))
+        assert "export" in notes_b[0] and "checkpoint" in notes_a[0]
+        assert jax.tree.structure(a) == jax.tree.structure(b)
+        assert all(np.array_equal(x, y) and x.dtype == y.dtype for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    assert arms_main(["export", str(tmp_path / "nothing"), "--format", "safetensors"]) == 1
     assert arms_main(["train", "--preset", "tiny", "--data", str(data), "--out", str(tmp_path / "z"),
                       "--rows", "ARMS", "--row", "SwitchVLA", *over]) == 1

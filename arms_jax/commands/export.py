@@ -9,6 +9,12 @@
   is the `flow` executor's: the `skill` executor drives a physics-side skill
   controller, which is the robot's, not the network's. The policy state and
   observation layouts are written beside it (`policy_step.json`).
+
+On a folder of `arms train --rows` (RUNS/rows.json), every model is exported to
+OUT/<model> and rows.json is copied, so `arms eval --ckpt OUT` runs every row on
+its own exported model (`eval.suites.load_policy_params` reads export
+directories): the weights travel without the optimizer state (a quarter of a
+checkpoint with AdamW moments and EMA).
 """
 from __future__ import annotations
 
@@ -21,7 +27,8 @@ HELP = "export a trained run: weights + config as safetensors, or the jitted pol
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("run", metavar="RUN", help="training run directory (config.json, checkpoints/)")
+    p.add_argument("run", metavar="RUN", help="training run directory (config.json, checkpoints/), or a "
+                   "folder of `arms train --rows` (rows.json: every model is exported)")
     p.add_argument("--format", required=True, choices=("safetensors", "jax-export"))
     p.add_argument("--out", default=None, metavar="DIR", help="output directory (default RUN/export)")
     p.add_argument("--platforms", default=None, help="jax-export lowering targets, e.g. cpu,cuda (default: this one)")
@@ -66,18 +73,35 @@ def _flat(fn, args):
 
 
 def run(args: argparse.Namespace) -> int:
+    from arms_jax.plumbing.errors import CheckpointError
+    from arms_jax.plumbing.rundir import atomic_write_bytes
+    from eval import row_runs
+
+    root = Path(args.run)
+    out = Path(args.out) if args.out else root / "export"
+    models = row_runs.read(root)
+    if models is None:
+        if not (root / "config.json").exists():
+            raise CheckpointError(f"{root}: expected a training run directory with config.json, "
+                                  f"or a folder of `arms train --rows` with {row_runs.ROWS_FILE}")
+        return _export_run(root, out, args)
+    for run_dir in sorted(set(models.values())):
+        if _export_run(run_dir, out / run_dir.name, args):
+            return 1
+    atomic_write_bytes(out / row_runs.ROWS_FILE, (root / row_runs.ROWS_FILE).read_bytes())
+    print(f"wrote {out / row_runs.ROWS_FILE}: `arms eval --ckpt {out}` runs every row on its exported model")
+    return 0
+
+
+def _export_run(run_dir: Path, out: Path, args: argparse.Namespace) -> int:
+    """Export one training run directory to `out` (the chosen format)."""
     import jax
     import numpy as np
 
     from arms_jax import config as config_lib
     from arms_jax import export
-    from arms_jax.plumbing.errors import CheckpointError
 
-    run_dir = Path(args.run)
-    if not (run_dir / "config.json").exists():
-        raise CheckpointError(f"{run_dir}: expected a training run directory with config.json")
     cfg = config_lib.load(run_dir / "config.json")
-    out = Path(args.out) if args.out else run_dir / "export"
     out.mkdir(parents=True, exist_ok=True)
     if args.format == "safetensors":
         _, params, notes = _policy_and_params(run_dir, cfg)
