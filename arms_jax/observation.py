@@ -105,6 +105,7 @@ def instruction_table(program: streams.StreamProgram, instr_len: int, split: str
     mask = np.zeros((streams.MAX_INSTR, instr_len), bool)
     valid = np.flatnonzero(np.asarray(program.in_valid))
     for n, (_, text, kind) in zip(valid, streams.instructions(program, split, class_names)):
+        tok.warn_if_cut(text, instr_len, 3, "policy.instr_len")
         ids[n], mask[n] = tok.encode(text, instr_len, prefix=(KIND_TAG[kind],))
     return ids, mask
 

@@ -41,7 +41,8 @@ class PolicyConfig:
       arrives: what the event makes possible is observable only then (the frame of an
       object placed at tick t is rendered after t's physics step).
     gate_threshold: trigger probability above which a guard's gate is on.
-    instr_len: tokens per instruction slot (tag + text).
+    instr_len: tokens per instruction slot (BOS, kind tag, text, EOS): 104 holds the longest
+      package instruction (94 bytes); a longer one is cut, with an InstructionCutWarning.
     """
     memory_mode: str = one_of("full", ("full", "none", "no_agent_tags", "no_temporal_order"))
     memory_capacity: int = ranged(16, lo=1)
@@ -57,7 +58,7 @@ class PolicyConfig:
     withhold_retries: int = ranged(4, lo=0)
     echo_wake: bool = True
     gate_threshold: float = ranged(0.5, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
-    instr_len: int = ranged(64, lo=8)
+    instr_len: int = ranged(104, lo=8)
     # Batched rollouts (Policy.batch_step): the backbone runs on the woken envs only, gathered
     # `decide_chunk` at a time (as many chunks as envs woke); 0 or >= the batch: on the whole batch.
     # At batch 600 with ~3 % of envs waking per tick some env wakes on almost every tick, so the

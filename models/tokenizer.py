@@ -17,6 +17,7 @@ fragments made with `encode_fragment`.
 """
 from __future__ import annotations
 
+import warnings
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -45,6 +46,28 @@ def special(name: str) -> int:
 
 def _prefix_ids(prefix: Sequence[str | int]) -> list[int]:
     return [p if isinstance(p, int) else special(p) for p in prefix]
+
+
+class InstructionCutWarning(UserWarning):
+    """An instruction longer than its token slot was cut: the words at its end (often the
+    destination and the urgency) never reach the model."""
+
+
+_CUT_WARNED: set = set()
+
+
+def warn_if_cut(text: str, max_len: int, reserved: int, field: str) -> bool:
+    """Whether `text` loses bytes in a slot of `max_len` tokens of which `reserved` are specials
+    (BOS, kind tag, EOS); the first such cut per (field, max_len) in a process warns, naming the
+    config field and the length that would keep every word."""
+    n = len(text.encode("utf-8"))
+    cut = n > max_len - reserved
+    if cut and (field, max_len) not in _CUT_WARNED:
+        _CUT_WARNED.add((field, max_len))
+        warnings.warn(f"{field}={max_len}: an instruction of {n} bytes is cut to {max_len - reserved} "
+                      f"({text!r}); set {field} >= {n + reserved} to keep every word", InstructionCutWarning,
+                      stacklevel=3)
+    return cut
 
 
 def _utf8_prefix(data: bytes, limit: int) -> bytes:

@@ -144,3 +144,28 @@ def test_composer_rejects_too_few_slots():
         streams.Composer(slot_kind=tuple(objects.KINDS)).check()
     with pytest.raises(ConfigError, match="stream.ticks"):
         streams.Composer(slot_kind=COMP.slot_kind, length=100).check()
+
+
+def test_every_package_instruction_fits_the_default_slots_whole():
+    """Every rendering of every template (each kind, split, paraphrase, class or category, destination,
+    ordinal, arm and urgency) fits policy.instr_len / data.instr_len with its BOS, kind tag and EOS, so
+    no instruction loses its destination or urgency (they come last) to the token slot."""
+    import itertools
+
+    from arms_jax.policy_config import PolicyConfig
+    from sim_mjx import language
+    from train.config import DataConfig
+    tpl = language.templates()
+    longest = 0
+    for split, kind in itertools.product(language.SPLITS, range(len(language.KINDS))):
+        for par, by_class, dest, ordinal, arm, prio in itertools.product(
+                range(language.num_paraphrases(kind, split)), (True, False), range(len(language.RECEPTACLES)),
+                range(len(tpl["ordinal"][split])), range(len(tpl["arm"][split])), range(language.PRIORITY_TIERS)):
+            names = objects.CLASS_NAMES if by_class else streams.CATEGORIES
+            for what in range(-1, len(names)):
+                text = language.render(language.Instr(kind=kind, what=what, by_class=by_class, dest=dest,
+                                                      ordinal=ordinal, arm=arm, priority=prio, paraphrase=par),
+                                       split, objects.CLASS_NAMES, streams.CATEGORIES)
+                longest = max(longest, len(text.encode("utf-8")))
+    assert longest == 94   # "keep an eye out: once a tennis ball is placed, drop it into the tray whenever ..."
+    assert longest + 3 <= PolicyConfig().instr_len and longest + 3 <= DataConfig().instr_len

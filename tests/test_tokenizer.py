@@ -57,3 +57,15 @@ def test_prefix_truncate_errors_and_batch():
     assert tok.decode_batch(b_ids, skip_special=True) == ["banana", "héllo ✋"]
     frag = tok.encode_fragment(" the carrot", prefix=("<memory>",))
     assert tok.decode(frag) == "<memory> the carrot" and frag.dtype == np.int32
+
+
+def test_a_cut_instruction_warns_once_naming_the_field_and_the_length_needed():
+    text = "whenever a milk carton appears, stow it in the bin when you are free"   # 68 bytes
+    tok._CUT_WARNED.discard(("policy.instr_len", 48))
+    with pytest.warns(tok.InstructionCutWarning, match=r"policy.instr_len=48: .* 68 bytes .* >= 71"):
+        assert tok.warn_if_cut(text, 48, 3, "policy.instr_len")
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert tok.warn_if_cut(text, 48, 3, "policy.instr_len")      # cut again, said once
+        assert not tok.warn_if_cut(text, 71, 3, "policy.instr_len")  # fits: no warning

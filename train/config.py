@@ -22,7 +22,7 @@ class DataConfig:
     frames: int = ranged(1, lo=1)                        # current frame + frames-1 past frames
     frame_stride: int = ranged(5, lo=1)                  # ticks between those frames
     max_instructions: int = ranged(4, lo=1)              # I: latest foreground + newest guards/recalls
-    instr_len: int = ranged(48, lo=1)                    # L tokens per instruction
+    instr_len: int = ranged(104, lo=1)                   # L tokens per instruction (as policy.instr_len)
     history: int = ranged(16, lo=0)                      # K most recent completed self-actions
     shuffle_buffer: int = ranged(4096, lo=1)             # samples held for shuffling
     resident_streams: int = ranged(8, lo=1)              # streams interleaved at once

@@ -121,11 +121,12 @@ def text_encoder() -> Callable[[str, int], tuple[np.ndarray, np.ndarray]]:
     """The instruction encoder `encode(text, max_len) -> (ids i32[L], mask bool[L])`: the
     project tokenizer (models.tokenizer.encode) when present, else a byte encoding."""
     try:
-        from models.tokenizer import encode
+        from models.tokenizer import encode, warn_if_cut
     except ImportError:
         return _byte_encode
 
     def project_encode(text: str, max_len: int) -> tuple[np.ndarray, np.ndarray]:
+        warn_if_cut(text, max_len, 3, "data.instr_len")   # BOS, EOS and the kind tag train.batch inserts
         ids, mask = encode(text, max_len)
         return np.asarray(ids, np.int32), np.asarray(mask, bool)
     return project_encode
