@@ -59,13 +59,14 @@ _CUT_WARNED: set = set()
 def warn_if_cut(text: str, max_len: int, reserved: int, field: str) -> bool:
     """Whether `text` loses bytes in a slot of `max_len` tokens of which `reserved` are specials
     (BOS, kind tag, EOS); the first such cut per (field, max_len) in a process warns, naming the
-    config field and the length that would keep every word."""
+    config field and the length that keeps that instruction whole."""
     n = len(text.encode("utf-8"))
     cut = n > max_len - reserved
     if cut and (field, max_len) not in _CUT_WARNED:
         _CUT_WARNED.add((field, max_len))
         warnings.warn(f"{field}={max_len}: an instruction of {n} bytes is cut to {max_len - reserved} "
-                      f"({text!r}); set {field} >= {n + reserved} to keep every word", InstructionCutWarning,
+                      f"({text!r}); {field} >= {n + reserved} keeps this one whole (cuts of other lengths "
+                      f"are not reported again)", InstructionCutWarning,
                       stacklevel=3)
     return cut
 
