@@ -105,9 +105,15 @@ def instruction_table(program: streams.StreamProgram, instr_len: int, split: str
     mask = np.zeros((streams.MAX_INSTR, instr_len), bool)
     valid = np.flatnonzero(np.asarray(program.in_valid))
     for n, (_, text, kind) in zip(valid, streams.instructions(program, split, class_names)):
-        tok.warn_if_cut(text, instr_len, 3, "policy.instr_len")
-        ids[n], mask[n] = tok.encode(text, instr_len, prefix=(KIND_TAG[kind],))
+        ids[n], mask[n] = encode_instruction(text, KIND_TAG[kind], instr_len)
     return ids, mask
+
+
+def encode_instruction(text: str, tag: str, instr_len: int) -> tuple[np.ndarray, np.ndarray]:
+    """The policy's encoding of one instruction: "<bos><tag>text<eos>" in instr_len tokens
+    (ids int32[L], mask bool[L]); a text too long is cut, with an InstructionCutWarning."""
+    tok.warn_if_cut(text, instr_len, 3, "policy.instr_len")
+    return tok.encode(text, instr_len, prefix=(tag,))
 
 
 def instruction_tables(programs: streams.StreamProgram, instr_len: int, split: str = "train"

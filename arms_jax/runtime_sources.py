@@ -133,8 +133,7 @@ def _instruction_rows(rec, instr_len: int, where: str) -> _Tables:
         if d["kind"] not in _KIND_TAG:
             raise DataError(f"{where}.instructions[{i}].kind: expected one of {', '.join(_KIND_TAG)}, "
                             f"got {d['kind']!r}")
-        tok.warn_if_cut(d["text"], instr_len, 3, "policy.instr_len")
-        ids[row], mask[row] = tok.encode(d["text"], instr_len, prefix=(_KIND_TAG[d["kind"]],))
+        ids[row], mask[row] = observation.encode_instruction(d["text"], _KIND_TAG[d["kind"]], instr_len)
         tick[row] = int(d["tick"])
         if d["kind"] == "guard":
             guards[int(d.get("guard_id", len(guards)))] = int(row)

@@ -84,17 +84,17 @@ def run(args: argparse.Namespace) -> int:
         if not (root / "config.json").exists():
             raise CheckpointError(f"{root}: expected a training run directory with config.json, "
                                   f"or a folder of `arms train --rows` with {row_runs.ROWS_FILE}")
-        return _export_run(root, out, args)
+        _export_run(root, out, args)
+        return 0
     for run_dir in sorted(set(models.values())):
-        if _export_run(run_dir, out / run_dir.name, args):
-            return 1
+        _export_run(run_dir, out / run_dir.name, args)
     atomic_write_bytes(out / row_runs.ROWS_FILE, (root / row_runs.ROWS_FILE).read_bytes())
     print(f"wrote {out / row_runs.ROWS_FILE}: `arms eval --ckpt {out}` runs every row on its exported model")
     return 0
 
 
-def _export_run(run_dir: Path, out: Path, args: argparse.Namespace) -> int:
-    """Export one training run directory to `out` (the chosen format)."""
+def _export_run(run_dir: Path, out: Path, args: argparse.Namespace) -> None:
+    """Export one training run directory to `out` (the chosen format); errors raise."""
     import jax
     import numpy as np
 
@@ -107,7 +107,7 @@ def _export_run(run_dir: Path, out: Path, args: argparse.Namespace) -> int:
         _, params, notes = _policy_and_params(run_dir, cfg)
         path = export.export_safetensors(params, config_lib.to_dict(cfg), out)
         print(f"wrote {path} ({'; '.join(notes)})")
-        return 0
+        return
 
     from arms_jax.observation import synthetic_obs
     from arms_jax.synthetic_stream import StreamSpec, instruction_arrays
@@ -131,4 +131,3 @@ def _export_run(run_dir: Path, out: Path, args: argparse.Namespace) -> int:
               "outputs": names_out, "notes": notes}
     (out / "policy_step.json").write_text(json.dumps(layout, indent=2) + "\n")
     print(f"wrote {path} and {out / 'policy_step.json'} ({'; '.join(notes)})")
-    return 0
