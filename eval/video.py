@@ -18,12 +18,12 @@ from typing import Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
-from mujoco import mjx
 
 from eval import online
 from eval.rollout_log import PRIMITIVES, RECEPTACLES, derive_served_actions
 from eval.metrics import ticks as to_ticks
 from sim_mjx import camera, streams
+from mujoco import mjx  # after sim_mjx, which imports it without the Warp notice
 
 VIDEO_FPS = 10
 FRAME_W, FRAME_H, SCALE = 160, 120, 4
