@@ -91,7 +91,7 @@ def test_models_resume_together_bit_exact(data, tmp_path, together):
 
 def test_variants_must_share_one_program(data, tmp_path, together):
     cfg, root, _ = together
-    with pytest.raises(ConfigError, match="may differ only in"):
+    with pytest.raises(ConfigError, match=r"may differ only in.*memory_capacity 8 vs 4.*--policy\.memory_capacity 4\)"):
         loop.train(cfg, data, tmp_path / "x", progress=False,
                    variants={"a": cfg.policy, "b": dataclasses.replace(cfg.policy, memory_capacity=4)})
     with pytest.raises(ConfigError, match="plain folder name"):

@@ -263,13 +263,14 @@ def _models_of(cfg: config_lib.RunConfig, run_dir: Path, variants: Optional[Mapp
     first = canonical_config(out[0].cfg.policy)
     for m in out[1:]:
         other = canonical_config(m.cfg.policy)
-        diff = [f"{f.name} {getattr(first, f.name)!r} vs {getattr(other, f.name)!r}"
-                for f in dataclasses.fields(first) if getattr(first, f.name) != getattr(other, f.name)]
-        if diff:
+        fields = [f.name for f in dataclasses.fields(first) if getattr(first, f.name) != getattr(other, f.name)]
+        if fields:
             from arms_jax.policy import SWITCHED
+            diff = ", ".join(f"policy.{f} {getattr(first, f)!r} vs {getattr(other, f)!r}" for f in fields)
+            same = " ".join(f"--policy.{f} {getattr(other, f)}" for f in fields)
             raise ConfigError(f"variants: models trained at once may differ only in {', '.join(SWITCHED)}; "
-                              f"{out[0].name} and {m.name} differ in policy." + ", policy.".join(diff)
-                              + "; train one of them apart (arms train --row NAME)")
+                              f"{out[0].name} and {m.name} differ in {diff}; train one of them apart "
+                              f"(arms train --row NAME), or give every model {m.name}'s value ({same})")
     return out
 
 
