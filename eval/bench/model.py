@@ -17,6 +17,10 @@ listed implementation's time over the row's, `attention_used` what the
 traced step really ran ("auto" may pick either, per call).
 
     python -m eval.bench model --attention xla,cudnn --mode train   # on a GPU: the fused-kernel ratio
+
+`--profile DIR` then traces a few more steps of every train row with
+`jax.profiler` (eval/bench/_profile.py) into DIR/<row>/ and writes where the
+device time went, by kernel kind and by kernel; the row gains `device_busy_ms`.
 """
 from __future__ import annotations
 
@@ -50,6 +54,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "row each: auto, xla (einsum reference), cudnn (fused kernel, GPU + bf16)")
     p.add_argument("--peak-tflops", type=float, default=None,
                    help="device peak for MFU (default: looked up from the device kind; none on CPU)")
+    p.add_argument("--profile", default=None, metavar="DIR",
+                   help="also trace --profile-calls steps of every train row into DIR/<row>/ and write where the "
+                   "device time went (by kernel kind, top kernels)")
+    p.add_argument("--profile-calls", type=int, default=3, help="steps traced per row with --profile")
     p.add_argument("--out", default="bench_results", help="directory for model.md / model.jsonl")
 
 
@@ -195,7 +203,7 @@ def add_speedups(rows: list[dict], key: str, group: tuple[str, ...]) -> None:
         r["speedup"] = first[g] / r[key]
 
 
-def bench_train(cfg, batch, text_len, repeats, warmup, peak):
+def bench_train(cfg, batch, text_len, repeats, warmup, peak, profile_dir=None, profile_calls=3):
     import jax
     import jax.numpy as jnp
 
@@ -235,8 +243,25 @@ def bench_train(cfg, batch, text_len, repeats, warmup, peak):
            "tokens_per_step": tokens, "step_ms": med * 1e3, "tokens_per_s": tokens / med,
            "tflops_per_step": flops / 1e12, "achieved_tflops": flops / med / 1e12,
            "mfu": (flops / med / peak) if peak else "n/a"}
+    if profile_dir is not None:
+        row.update(_profile_row(run, row, profile_dir, profile_calls))
     state.clear()  # drop the params before the next preset is built
     return row
+
+
+def _profile_row(run, row: dict, profile_dir, calls: int) -> dict:
+    """Trace `calls` more steps into profile_dir/<row>/, write its kind and kernel tables there."""
+    from pathlib import Path
+
+    from eval.bench.common import write_results
+    from eval.bench._profile import profile_calls
+    d = Path(profile_dir) / f"{row['preset']}_b{row['batch']}_{row['attention']}_remat-{row['remat']}"
+    res = profile_calls(run, calls, d)
+    head = (f"{row['preset']} batch {row['batch']}: step {row['step_ms']:.1f} ms (timed without the trace), "
+            f"device busy {res['device_busy_ms']:.1f} ms per step ({res['source']}), {calls} steps traced\n")
+    write_results(d, "profile_kinds", res["kinds"], head)
+    write_results(d, "profile_kernels", res["kernels"], head)
+    return {"device_busy_ms": res["device_busy_ms"], "profile": str(d)}
 
 
 def bench_latency(cfg, text_len, steps, repeats, warmup, peak):
@@ -280,6 +305,8 @@ def run(args: argparse.Namespace) -> int:
         return PRESETS[name]
     if args.repeats < 1:
         raise ConfigError(f"--repeats: expected >= 1, got {args.repeats}")
+    if args.profile_calls < 1:
+        raise ConfigError(f"--profile-calls: expected >= 1, got {args.profile_calls}")
     from arms_jax.plumbing.sections import check_section
     attns = attention_list(args.attention)
     batches = int_list(args.batch, "--batch")
@@ -303,8 +330,9 @@ def run(args: argparse.Namespace) -> int:
     for cfg in train_cfgs:
         for batch in batches:
             rows.append(_or_oom(lambda: bench_train(cfg, batch, args.train_text_len, args.repeats, args.warmup,
-                                                    peak), {"bench": "train_step", "preset": cfg.name,
-                                                            "attention": cfg.attention_impl, "batch": batch}))
+                                                    peak, args.profile, args.profile_calls),
+                                {"bench": "train_step", "preset": cfg.name, "attention": cfg.attention_impl,
+                                 "batch": batch}))
     for cfg in lat_cfgs:
         rows.append(bench_latency(cfg, args.latency_text_len, args.flow_steps, args.repeats, args.warmup, peak))
     add_speedups([r for r in rows if r["bench"] == "train_step" and "step_ms" in r], "step_ms", ("preset", "batch"))
