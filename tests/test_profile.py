@@ -18,6 +18,7 @@ def _x(pid, tid, name, ts, dur):
 
 def test_kernel_kinds():
     assert P.kernel_kind("sm90_xmma_gemm_bf16bf16_bf16f32") == "matmul"
+    assert P.kernel_kind("nvjet_tst_192x192_64x3_2x1_v_bz_coopB_TNT") == "matmul"   # cuBLAS 12.8+ on Hopper
     assert P.kernel_kind("cudnn_generated_fort_native_sdpa_sm90") == "attention"
     assert P.kernel_kind("loop_convert_fusion.3") == "elementwise"   # "convert" is not a convolution
     assert P.kernel_kind("input_reduce_fusion") == "reduction"

@@ -22,7 +22,7 @@ from typing import Any, Callable
 # First match wins: attention kernels also contain "gemm"-like words, so they come first.
 KINDS = (
     ("attention", ("cudnn", "fmha", "flash", "sdpa", "attention")),
-    ("matmul", ("gemm", "cublas", "cutlass", "xmma", "wgmma", "matmul", "dot", "convolution")),
+    ("matmul", ("gemm", "cublas", "nvjet", "cutlass", "xmma", "wgmma", "matmul", "dot", "convolution")),
     ("layout", ("memcpy", "memset", "copy", "transpose", "concatenate", "dynamic-update-slice",
                 "dynamic_update_slice", "pad")),
     ("reduction", ("reduce", "softmax", "norm")),
