@@ -11,7 +11,7 @@ import pkgutil
 import sys
 from typing import Optional, Sequence
 
-from arms_jax.plumbing.errors import ArmsError, ConfigError, did_you_mean
+from arms_jax.plumbing.errors import ArmsError, ConfigError, did_you_mean, is_device_oom
 
 _EPILOG = """config:
   every command takes --preset {tiny,compact,small,base,pi05}, --config FILE (YAML/JSON)
@@ -43,7 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--preset", default=None, help="named preset for every config section (default: tiny)")
         p.add_argument("--config", default=None, metavar="FILE", help="YAML/JSON run config (or a run dir)")
         mod.add_arguments(p)
-        p.set_defaults(_run=mod.run, _parser=p)
+        p.set_defaults(_run=mod.run, _parser=p, _oom_hint=getattr(mod, "oom_hint", None))
     return parser
 
 
@@ -89,6 +89,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return int(args._run(args) or 0)
     except ArmsError as e:
         print(f"arms {args.command}: error: {e}", file=sys.stderr)
+        return 1
+    except Exception as e:
+        if not is_device_oom(e):
+            raise
+        # XLA's own message is a traceback ending in a byte count; say which flags use less memory
+        what = str(e).strip().splitlines()[0][:200]
+        hint = args._oom_hint(args) if args._oom_hint else ""
+        print(f"arms {args.command}: error: the device ran out of memory ({what})" + (f"; {hint}" if hint else ""),
+              file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print(f"arms {args.command}: interrupted", file=sys.stderr)

@@ -112,3 +112,37 @@ def test_bench_build_bad_flags_are_named(capsys, flags, named):
     assert main(["build", *flags]) == 1
     err = capsys.readouterr().err
     assert named in err and "Traceback" not in err
+
+
+def _real_device_oom(*_a, **_k):
+    """XLA's own out-of-memory error: a 4 TiB buffer (fails at allocation, nothing is touched)."""
+    import jax
+    import jax.numpy as jnp
+    jax.jit(lambda: jnp.ones((2**42,), jnp.uint8))().block_until_ready()
+
+
+@pytest.mark.parametrize("argv, flag", [
+    (["train", "--source", "live", "--out", "RUN", "--train.batch_size", "6"], "--train.batch_size (now 6)"),
+    (["eval", "--ckpt", "RUN", "--batch", "12"], "--batch (now 12 envs"),
+])
+def test_device_oom_is_one_line_naming_the_batch_flag(capsys, monkeypatch, tmp_path, argv, flag):
+    from arms_jax.commands import eval as eval_cmd
+    from arms_jax.commands import train as train_cmd
+    monkeypatch.setattr(train_cmd, "run", _real_device_oom)
+    monkeypatch.setattr(eval_cmd, "run", _real_device_oom)
+    argv = [str(tmp_path / a) if a == "RUN" else a for a in argv]
+    assert cli.main(argv) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert err.startswith(f"arms {argv[0]}: error: the device ran out of memory (RESOURCE_EXHAUSTED"), err
+    assert flag in err, err
+
+
+def test_other_runtime_errors_still_raise(monkeypatch):
+    from arms_jax.commands import info
+
+    def boom(_args):
+        raise RuntimeError("not a memory problem")
+    monkeypatch.setattr(info, "run", boom)
+    with pytest.raises(RuntimeError, match="not a memory problem"):
+        cli.main(["info"])

@@ -32,6 +32,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     e.add_argument("--split", default=None, choices=("train", "val"))
 
 
+def oom_hint(args: argparse.Namespace) -> str:
+    """What to change when the oracle rollouts of a build do not fit the device (cli prints it)."""
+    if getattr(args, "data_cmd", None) != "build":
+        return ""
+    return f"lower --batch (now {args.batch} streams rolled out together)"
+
+
 def run(args: argparse.Namespace) -> int:
     from train import dataset as ds
     if args.data_cmd == "build":

@@ -39,6 +39,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="arms_out/eval", help="output directory")
 
 
+def oom_hint(args: argparse.Namespace) -> str:
+    """What to change when a rollout batch does not fit the device (cli prints it after the error)."""
+    return f"lower --batch (now {args.batch or args.cfg.sim.num_envs} envs at once)"
+
+
 def run(args: argparse.Namespace) -> int:
     from arms_jax.plumbing.errors import ConfigError
     if args.device is not None:

@@ -40,6 +40,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "arms eval --ckpt RUNS gives each row its own model")
 
 
+def oom_hint(args: argparse.Namespace) -> str:
+    """What to change when the train step does not fit the device (cli prints it after the error)."""
+    t = args.cfg.train
+    per = " per model" if args.rows else ""
+    return (f"lower --train.batch_size (now {t.batch_size}{per}), or keep it and split each update into "
+            f"K micro-batches with --train.grad_accum K (now {t.grad_accum}), or recompute activations in "
+            f"the backward pass with --model.remat true")
+
+
 def make_source(cfg, source: str, data: str | None, run_dir: str, progress):
     """The `loop.train(source=...)` factory for --source / --dagger (None: the plain --data path)."""
     from arms_jax.plumbing.errors import ConfigError

@@ -25,6 +25,12 @@ class SimError(ArmsError):
     """The simulated world was asked for something it cannot do."""
 
 
+def is_device_oom(e: BaseException) -> bool:
+    """True for XLA's out-of-memory runtime error (its type has no stable import path across jax versions)."""
+    s = str(e)
+    return "RESOURCE_EXHAUSTED" in s or "out of memory" in s.lower()
+
+
 def did_you_mean(name: str, options: Iterable[str]) -> str:
     """' (did you mean 'x'?)' for the closest option, or '' when none is close."""
     close = difflib.get_close_matches(name, list(options), n=1, cutoff=0.6)

@@ -168,10 +168,11 @@ def attention_list(text: str) -> list[str]:
 
 def _or_oom(fn, ident: dict) -> dict:
     """fn()'s row, or `ident` + {"error": ...} when the device runs out of memory (the other rows go on)."""
+    from arms_jax.plumbing.errors import is_device_oom
     try:
         return fn()
-    except Exception as e:  # XlaRuntimeError has no stable import path across jax versions
-        if "RESOURCE_EXHAUSTED" not in str(e) and "out of memory" not in str(e).lower():
+    except Exception as e:
+        if not is_device_oom(e):
             raise
         import gc
         gc.collect()
