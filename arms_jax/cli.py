@@ -6,10 +6,13 @@ overrides (`--train.lr 3e-4`), resolved by `arms_jax.config.resolve`.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import pkgutil
 import sys
-from typing import Optional, Sequence
+import warnings
+from pathlib import Path
+from typing import Iterator, Optional, Sequence
 
 from arms_jax.plumbing.errors import ArmsError, ConfigError, did_you_mean, is_device_oom
 
@@ -66,6 +69,33 @@ def _take_common_options(args: argparse.Namespace, rest: list[str]) -> list[str]
     return out
 
 
+_PACKAGES = ("arms_jax", "eval", "models", "sim_mjx", "train")
+
+
+@contextlib.contextmanager
+def _one_line_warnings(command: str) -> Iterator[None]:
+    """The project's own warnings (raised in its files, or of its warning classes) print as
+    `arms CMD: warning: MESSAGE`, without Python's file:line and the echoed `warnings.warn(...)`
+    source line; other packages' as Python prints them."""
+    root = Path(__file__).resolve().parent.parent
+    default = warnings.formatwarning
+
+    def fmt(message, category, filename, lineno, line=None):
+        ours = category.__module__.split(".")[0] in _PACKAGES   # ours even when stacklevel names the caller
+        if not ours:
+            try:
+                ours = Path(filename).resolve().relative_to(root).parts[0] in _PACKAGES
+            except (ValueError, IndexError, OSError):
+                pass
+        return f"arms {command}: warning: {message}\n" if ours else default(message, category, filename, lineno, line)
+
+    warnings.formatwarning = fmt
+    try:
+        yield
+    finally:
+        warnings.formatwarning = default
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Entry point of the `arms` console script; returns the exit code."""
     parser = build_parser()
@@ -86,7 +116,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             msg += did_you_mean(first.split("=")[0], sub._option_string_actions)
         sub.error(msg)  # exits 2 with the subcommand's usage
     try:
-        return int(args._run(args) or 0)
+        with _one_line_warnings(args.command):
+            return int(args._run(args) or 0)
     except ArmsError as e:
         print(f"arms {args.command}: error: {e}", file=sys.stderr)
         return 1

@@ -146,3 +146,29 @@ def test_other_runtime_errors_still_raise(monkeypatch):
     monkeypatch.setattr(info, "run", boom)
     with pytest.raises(RuntimeError, match="not a memory problem"):
         cli.main(["info"])
+
+
+def test_project_warnings_are_one_line_others_as_python_prints_them(tmp_path):
+    # a subprocess: pytest records warnings itself, so only a plain process shows what a user sees
+    code = (
+        "import sys, warnings\n"
+        "from arms_jax import cli\n"
+        "from arms_jax.commands import info\n"
+        "from eval import suites\n"
+        "from models import tokenizer\n"
+        "def run(args):\n"
+        "    warnings.warn_explicit('logs/arms.jsonl: holds other episodes', RuntimeWarning,\n"
+        "                           suites.__file__, 221)\n"                    # raised in a project file
+        "    tokenizer.warn_if_cut('x' * 20, 8, 3, 'policy.instr_len')\n"      # a project class, any file
+        "    warnings.warn_explicit('from elsewhere', UserWarning, '/elsewhere/lib.py', 1)\n"
+        "    return 0\n"
+        "info.run = run\n"
+        "sys.exit(cli.main(['info']))\n")
+    r = subprocess.run([sys.executable, "-W", "always", "-c", code], capture_output=True, text=True,
+                       cwd=tmp_path, timeout=120)
+    assert r.returncode == 0, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert lines[0] == "arms info: warning: logs/arms.jsonl: holds other episodes", r.stderr
+    assert lines[1].startswith("arms info: warning: policy.instr_len=8: an instruction of 20 bytes is cut to 5"), r.stderr
+    assert lines[2].startswith("/elsewhere/lib.py:1: UserWarning: from elsewhere"), r.stderr
+    assert len(lines) == 3, r.stderr          # no echoed source lines
