@@ -27,8 +27,11 @@ the row's Policy from the canonical config (those fields at their defaults) and 
 the row's `Switches` to the agent as part of its params, and `policy_agent` reuses
 its init/tick functions per (policy, split, instructions, controller), so rows that
 differ only in switches share one compiled rollout (eval.online caches per tick).
-The switches are the agent's per-env params (`Agent.per_env`), so such rows also
-run together in one batch, each env with its row's switches (`online.evaluate_rows`).
+Recognition→Controller is one more such row: its naive controller is in every
+policy program, forcing the decisions only of envs whose `naive_controller` flag
+is set (a select, so the other rows' logs are unchanged). The switches and that
+flag are the agent's per-env params (`Agent.per_env`), so such rows also run
+together in one batch, each env with its row's settings (`online.evaluate_rows`).
 """
 from __future__ import annotations
 
@@ -175,18 +178,25 @@ def memory_claims(mem) -> tuple[MemoryClaim, ...]:
 
 
 def policy_agent(name: str, policy, params, split: str = "heldout", instructions_path: Optional[str] = None,
-                 controller: Optional["NaiveController"] = None, switches=None) -> Agent:
+                 controller: Optional["OracleDecisions"] = None, switches=None,
+                 naive_controller: bool = False) -> Agent:
     """An `Agent` running `policy` (arms_jax.policy.Policy) with `params`; the env needs camera=True.
 
-    switches: the row's arms_jax.policy.Switches (default: those of `policy.policy_cfg`). They travel
-    in the agent's params ({"policy": params, "switches": ...}), so agents of one policy share their
-    functions and compiled programs whatever their switches; "switches" is per-env (`Agent.per_env`), so
-    agents of one policy also run in one batch (eval.online.evaluate_rows), env b with its row's."""
+    switches: the row's arms_jax.policy.Switches (default: those of `policy.policy_cfg`); naive_controller:
+    the decisions come from `NaiveController` (Recognition→Controller). Both travel in the agent's params
+    ({"policy": params, "switches": ..., "naive_controller": bool[]}), so agents of one policy share their
+    functions and compiled programs whatever their settings; both are per-env (`Agent.per_env`), so
+    agents of one policy also run in one batch (eval.online.evaluate_rows), env b with its row's.
+    controller: a controller with a program of its own (`OracleDecisions`), forcing every env."""
     from arms_jax.policy import Switches
     init, tick, host_extra, claims = _policy_program(policy, split, instructions_path, controller)
     sw = Switches.of(policy.policy_cfg) if switches is None else switches
-    return Agent(name, init, tick, params={"policy": params, "switches": sw}, record=POLICY_RECORD,
-                 claims=claims, host_extra=host_extra, per_env=("switches",))
+    return Agent(name, init, tick, params={"policy": params, "switches": sw,
+                                           "naive_controller": jnp.asarray(bool(naive_controller))},
+                 record=POLICY_RECORD, claims=claims, host_extra=host_extra, per_env=PER_ENV)
+
+
+PER_ENV = ("switches", "naive_controller")     # a policy agent's per-env params
 
 
 @functools.lru_cache(maxsize=8)
@@ -195,13 +205,16 @@ def _policy_program(policy, split: str, instructions_path: Optional[str], contro
     eval.online's compiled rollout, cached per tick function, is shared by every row that uses it)."""
     skill = policy.policy_cfg.executor == "skill"
 
+    def the_controller(env):
+        # without a controller of its own, the program carries the naive one for the envs that ask for it
+        return controller if controller is not None else NaiveController(env.scene.num_slots)
+
     def init(env, params, key, state, extra):
         if "rgb" not in state.obs:
             raise ConfigError("sim.camera: expected True for a learned policy (it watches the head camera)")
         return PolicyCarry(ps=policy.init_state(key, env.scene.home_qpos14, params["switches"]),
                            tracker=obs_lib.tracker_init(env.scene.num_slots),
-                           pinch=jnp.asarray(UNKNOWN_PINCH),
-                           controller=controller.init(env) if controller is not None else jnp.zeros(()))
+                           pinch=jnp.asarray(UNKNOWN_PINCH), controller=the_controller(env).init(env))
 
     def tick(env, params, states, carry: PolicyCarry, programs, extra):
         unstaged = states
@@ -209,14 +222,16 @@ def _policy_program(policy, split: str, instructions_path: Optional[str], contro
         tracker, done = jax.vmap(lambda s, t: obs_lib.track_completions(env, s, t))(states, carry.tracker)
         obs = jax.vmap(lambda s, p, i, m, d: obs_lib.observe(env, s, p, i, m, d, with_world=skill))(
             states, programs, extra["ids"], extra["mask"], done)
-        ctrl = carry.controller
-        if controller is not None:
-            ctrl, forced = jax.vmap(lambda c, o, p, s: controller.decide(env, c, o, p, s))(
-                ctrl, obs, programs, unstaged)
-            obs = obs._replace(teacher=forced)
+        ctl = the_controller(env)
+        ctrl, forced = jax.vmap(lambda c, o, p, s: ctl.decide(env, c, o, p, s))(
+            carry.controller, obs, programs, unstaged)
+        if controller is None:
+            # the naive controller forces decisions only (never the gate or the state head), so an env
+            # without the flag forces nothing: the same as no teacher, select for select
+            forced = forced._replace(use_decision=forced.use_decision & params["naive_controller"])
+        obs = obs._replace(teacher=forced)
         action, ps, info = policy.batch_step(params["policy"], carry.ps, obs)
-        if controller is not None:
-            ctrl = jax.vmap(controller.observe)(ctrl, info)
+        ctrl = jax.vmap(ctl.observe)(ctrl, info)
         states = jax.vmap(env.step)(states, action)
         f, pinch = jax.vmap(lambda s, p, prim: world_facts(env, s, p, prim))(states, carry.pinch,
                                                                               info["executed_primitive"])
@@ -314,7 +329,6 @@ def make_agent(row: str, policy_cls, base_cfg: PolicyConfig, model_cfg, params, 
     from arms_jax.policy import Switches, canonical_config
     cfg = row_config(row, base_cfg)
     policy = policy_cls(canonical_config(cfg), model_cfg, scene.num_slots, scene)
-    ctrl = (NaiveController(scene.num_slots) if row == RECOGNITION_CONTROLLER
-            else OracleDecisions() if row == ORACLE_DECISIONS else None)
-    return policy_agent(row, policy, params, split, instructions_path, controller=ctrl,
-                        switches=Switches.of(cfg))
+    return policy_agent(row, policy, params, split, instructions_path,
+                        controller=OracleDecisions() if row == ORACLE_DECISIONS else None,
+                        switches=Switches.of(cfg), naive_controller=row == RECOGNITION_CONTROLLER)

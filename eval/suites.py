@@ -239,8 +239,8 @@ def _evaluate_rows(st: _Setup, out: Path, families: Sequence[str], instructions:
 
     Rows that share one program (`online.same_program`: Table 2's switchable rows, built from one
     canonical config with their switches as per-env data) run as ONE rollout (`online.evaluate_rows`,
-    batch `st.batch` over their (row, family, episode) triples); the Oracle, Recognition→Controller,
-    the oracle-decisions row and a row of another memory capacity run apart. Each row's logs equal
+    batch `st.batch` over their (row, family, episode) triples; Recognition→Controller is one of them);
+    the Oracle, the oracle-decisions row and a row of another memory capacity run apart. Each row's logs equal
     its own run's; its stats' episodes_per_s and wall_s are the shared rollout's (rollout_rows > 1,
     rollout_group names the rows). resume: a row keeps the planned episodes its log holds
     (`planned_logs`): all of them are read back, not rerun; otherwise only the missing ones run, so

@@ -164,8 +164,9 @@ def test_oracle_decisions_through_the_policy_follow_the_oracle():
 
 def test_rows_that_differ_in_switches_share_one_agent_program():
     """make_agent builds switchable rows from the canonical config: one set of init/tick functions, so
-    eval.online's compiled rollout (cached per tick function) is shared; the switches ride in params.
-    Recognition→Controller and a MemoryVLA of another capacity keep their own."""
+    eval.online's compiled rollout (cached per tick function) is shared; the switches and the naive
+    controller's flag ride in params (Recognition→Controller's alone set). A MemoryVLA of another
+    capacity and the oracle-decisions row keep their own."""
     import jax
 
     from arms_jax.config import preset
@@ -176,7 +177,7 @@ def test_rows_that_differ_in_switches_share_one_agent_program():
     rc = preset("tiny")
     scene = build_scene(SimConfig(num_slots=8))
     params = {"w": jnp.zeros(3)}
-    rows = (B.ARMS, *B.ABLATIONS, "Fixed-rate VLA (sliding window)", "SwitchVLA")
+    rows = (B.ARMS, *B.ABLATIONS, "Fixed-rate VLA (sliding window)", "SwitchVLA", B.RECOGNITION_CONTROLLER)
     agents = {r: B.make_agent(r, Policy, rc.policy, rc.model, params, scene) for r in rows}
     first = agents[B.ARMS]
     env = type("Env", (), {"scene": scene})()        # what the runner's cache keys on, no physics
@@ -187,6 +188,7 @@ def test_rows_that_differ_in_switches_share_one_agent_program():
         want = Switches.of(B.row_config(r, rc.policy))
         assert jax.tree.map(lambda x, y: bool(x == y), a.params["switches"], want) == \
             jax.tree.map(lambda _: True, want), r
+        assert bool(a.params["naive_controller"]) == (r == B.RECOGNITION_CONTROLLER), r
     assert rc.policy.memory_capacity != B.MEMORYVLA_CAPACITY
-    for own in (B.RECOGNITION_CONTROLLER, "MemoryVLA"):
+    for own in (B.ORACLE_DECISIONS, "MemoryVLA"):
         assert B.make_agent(own, Policy, rc.policy, rc.model, params, scene).tick is not first.tick

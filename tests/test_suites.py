@@ -112,10 +112,11 @@ def test_an_interrupted_row_resumes_with_the_episodes_it_kept(tmp_path, monkeypa
 
 @pytest.mark.slow   # about 2 min cold; the parts are checked fast in test_policy / test_baselines
 def test_switchable_rows_as_one_rollout_equal_the_rows_run_alone(tmp_path):
-    """Two switchable rows (ARMS, Fixed-rate: memory, embodied state and backbone stride differ) run as
-    ONE rollout (batch 2 over (row, family B, episode): each batch mixes the rows) write exactly the
-    logs, kept readouts and episode counts each row gives alone at the same batch; resume reads the
-    complete rows back and reruns only a missing one. Fresh tiny weights (no checkpoint), 30 ticks."""
+    """Three switchable rows (ARMS; Fixed-rate: memory, embodied state and backbone stride differ;
+    Recognition→Controller: its naive controller forces the decisions) run as ONE rollout (batch 2 over
+    (row, family B, episode): each batch mixes the rows) write exactly the logs, kept readouts and
+    episode counts each row gives alone at the same batch; resume reads the complete rows back and
+    reruns only a missing one. Fresh tiny weights (no checkpoint), 30 ticks."""
     import numpy as np
 
     from eval import baselines as B
@@ -123,11 +124,14 @@ def test_switchable_rows_as_one_rollout_equal_the_rows_run_alone(tmp_path):
     fixed = "Fixed-rate VLA (sliding window)"
     cfg = config_lib.override(config_lib.preset("tiny"), {"stream.skill_ticks": "6"})
     st = suites._setup(cfg, None, 2, (B.ORACLE_DECISIONS,), None, 2, 30, ("B",))
-    group = st._replace(rows=(B.ARMS, fixed))
+    group = st._replace(rows=(B.ARMS, fixed, B.RECOGNITION_CONTROLLER))
     keep = ("backbone_called",)
     _, extra, _, kept = suites._evaluate_rows(group, tmp_path / "group", ("B",), None, keep_records=keep)
-    assert [extra[r]["rollout_rows"] for r in group.rows] == [2, 2]
-    assert extra[B.ARMS]["rollout_group"] == f"{B.ARMS} + {fixed}" and extra[B.ARMS]["episodes"] == 2
+    assert [extra[r]["rollout_rows"] for r in group.rows] == [3, 3, 3]
+    assert extra[B.ARMS]["rollout_group"] == f"{B.ARMS} + {fixed} + {B.RECOGNITION_CONTROLLER}"
+    assert extra[B.ARMS]["episodes"] == 2
+    logs = {r: (tmp_path / "group" / "logs" / f"{suites.slug(r)}.jsonl").read_text() for r in group.rows}
+    assert len(set(logs.values())) == 3                          # the rows act differently
     for r in group.rows:
         _, ex1, _, kept1 = suites._evaluate_rows(st._replace(rows=(r,)), tmp_path / "seq", ("B",), None,
                                                  keep_records=keep)
