@@ -192,7 +192,7 @@ def generate_mjcf(cfg: SimConfig) -> str:
     return f"""<mujoco model="arms_dual_arm">
 <compiler angle="radian" autolimits="true"/>
 <option timestep="{cfg.physics_dt}" iterations="{cfg.solver_iterations}" ls_iterations="{cfg.ls_iterations}"
-        solver="Newton" integrator="implicitfast" cone="pyramidal">
+        solver="{cfg.solver}" integrator="implicitfast" cone="pyramidal">
   <flag eulerdamp="disable"/>
 </option>
 <size memory="4M"/>

@@ -107,6 +107,17 @@ def test_mjx_jacobian_layout_applies_to_the_mjx_model_only():
         check_section(SimConfig(mjx_jacobian="block"), "sim")
 
 
+def test_solver_reaches_both_backends():
+    """sim.solver is the MJCF's option: the C model (mujoco.rollout) and the MJX model both read it."""
+    from mujoco import mjx
+    for name, enum in (("Newton", mujoco.mjtSolver.mjSOL_NEWTON), ("CG", mujoco.mjtSolver.mjSOL_CG)):
+        s = build_scene(SimConfig(solver=name))
+        assert s.model.opt.solver == enum
+        assert int(mjx.put_model(s.model, impl="jax").opt.solver) == int(enum)
+    with pytest.raises(ConfigError, match="sim.solver"):
+        check_section(SimConfig(solver="PGS"), "sim")       # MuJoCo C has it, MJX does not
+
+
 def test_loads_in_mjx_warp(scene):
     pytest.importorskip("warp")
     from mujoco import mjx

@@ -12,7 +12,8 @@ same controls on the same cores (the two interleaved, median of `--repeats`;
 A tick is one 50 Hz control step (`substeps` physics steps). `--contact-budget`
 times the MJX columns under several contact budgets in one run (points/pairs:
 `sim.max_contact_points` / `sim.max_geom_pairs`, 0/0 = every contact slot), and
-`--jacobian` under several MJX Jacobian layouts (`sim.mjx_jacobian`).
+`--jacobian` under several MJX Jacobian layouts (`sim.mjx_jacobian`), `--solver` under
+several constraint solvers (`sim.solver`).
 """
 from __future__ import annotations
 
@@ -37,6 +38,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "(default: the SimConfig defaults)")
     p.add_argument("--jacobian", default="auto", help="comma list of MJX Jacobian layouts (sim.mjx_jacobian): "
                    "auto, dense, sparse")
+    p.add_argument("--solver", default="", help="comma list of constraint solvers (sim.solver): Newton, CG "
+                   "(default: the SimConfig default)")
     p.add_argument("--cpu-kinematics", default="host", help="comma list of frame sources for c_expert: "
                    "host (mj_kinematics per world), jax (mjx.kinematics in the jitted expert)")
     p.add_argument("--out", default="runs/bench", help="directory for sim.md / sim.jsonl")
@@ -109,7 +112,8 @@ def _init(env, scene, batch: int):
     return jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(0), batch))
 
 
-def _time_jax(impl: str, column: str, batch: int, args, budget: tuple[int, int], jacobian: str = "auto") -> dict:
+def _time_jax(impl: str, column: str, batch: int, args, budget: tuple[int, int], jacobian: str = "auto",
+              solver: str = "Newton") -> dict:
     import jax
 
     from eval.bench.common import time_call
@@ -117,7 +121,8 @@ def _time_jax(impl: str, column: str, batch: int, args, budget: tuple[int, int],
     from sim_mjx.env import DualArmEnv
 
     cfg = SimConfig(num_envs=batch, impl=impl, num_slots=args.num_slots, camera=column in ("camera", "full"),
-                    max_contact_points=budget[0], max_geom_pairs=budget[1], mjx_jacobian=jacobian)
+                    max_contact_points=budget[0], max_geom_pairs=budget[1], mjx_jacobian=jacobian,
+                    solver=solver)
     env = DualArmEnv(cfg)
     fn = _tick_fn(env, column, env.scene, args.ticks)
     box = list(_init(env, env.scene, batch))
@@ -216,6 +221,7 @@ def run(args: argparse.Namespace) -> int:
 
     from arms_jax.plumbing import compile_cache
     from eval.bench.common import write_results
+    from sim_mjx.config import SimConfig
     compile_cache.enable()  # first compiles of the world take minutes on a small CPU
     columns = _csv(args.columns, COLUMNS, "--columns")
     impls = _csv(args.impl, ("jax", "warp"), "--impl")
@@ -225,14 +231,16 @@ def run(args: argparse.Namespace) -> int:
         batches = [b for b in batches if b <= 256] or [256]  # shared CPU: cap the batch
     budgets = _budgets(args.contact_budget)
     jacobians = _csv(args.jacobian, ("auto", "dense", "sparse"), "--jacobian")
+    solvers = _csv(args.solver, ("Newton", "CG"), "--solver") or [SimConfig().solver]
     rows = []
     for b in batches:
         for impl in impls:
             for col in [c for c in columns if c not in ("mujoco_c", "c_expert")]:
-                for bud, jac in [(bud, jac) for bud in budgets for jac in jacobians]:
-                    row = {"impl": impl, "column": col, "batch": b, "budget": "%d/%d" % bud, "jacobian": jac}
+                for bud, jac, sol in [(bud, jac, sol) for bud in budgets for jac in jacobians for sol in solvers]:
+                    row = {"impl": impl, "column": col, "batch": b, "budget": "%d/%d" % bud, "jacobian": jac,
+                           "solver": sol}
                     try:
-                        rows.append({**row, **_time_jax(impl, col, b, args, bud, jac)})
+                        rows.append({**row, **_time_jax(impl, col, b, args, bud, jac, sol)})
                     except Exception as e:  # an impl missing here (e.g. warp without a GPU) is a row, not a crash
                         rows.append({**row, "error": f"{type(e).__name__}: {e}"[:120]})
                     print(rows[-1], flush=True)
@@ -244,7 +252,7 @@ def run(args: argparse.Namespace) -> int:
             for kin in _csv(args.cpu_kinematics, ("host", "jax"), "--cpu-kinematics"):
                 rows += _time_c_expert(b, kin, args)
                 print(rows[-2], rows[-1], sep="\n", flush=True)
-    cols = ("impl", "column", "batch", "budget", "jacobian", "ticks_per_s", "ms_per_tick", "compile_s", "ratio", "error")
+    cols = ("impl", "column", "batch", "budget", "jacobian", "solver", "ticks_per_s", "ms_per_tick", "compile_s", "ratio", "error")
     rows = [{c: r.get(c, "") for c in cols} for r in rows]
     write_results(args.out, "sim", rows, header=f"ticks per call {args.ticks}, num_slots {args.num_slots}, "
                   "camera 64x64 (SimConfig defaults)\n")
