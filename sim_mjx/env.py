@@ -64,6 +64,19 @@ def _tree_where(pred, a, b):
     return jax.tree_util.tree_map(lambda x, y: jnp.where(pred, x, y), a, b)
 
 
+def _reset_where(pred, home: mjx.Data, data: mjx.Data, impl: str) -> mjx.Data:
+    """`home` where `pred` (a NaN reset), else `data`.
+
+    For MJX-Warp only the public fields are selected and `_impl` stays `data`'s: its contact
+    buffers are outputs of Warp's collision call, recomputed by the next step, and a per-env select
+    of them under `vmap` leaks tracers out of MJX-Warp's batching rule (UnexpectedTracerError).
+    """
+    if impl != "warp":
+        return _tree_where(pred, home, data)
+    names = [f.name for f in dataclasses.fields(data) if f.name != "_impl"]
+    return data.replace(**{n: _tree_where(pred, getattr(home, n), getattr(data, n)) for n in names})
+
+
 class DualArmEnv:
     """Two arms, a table, three receptacles, `cfg.num_slots` object slots.
 
@@ -169,7 +182,7 @@ class DualArmEnv:
         full = self._contact_full(data)
         finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
         bad = ~finite
-        data = _tree_where(bad, self._home, data)
+        data = _reset_where(bad, self._home, data, self.cfg.impl)
         info = {**info, "t": info["t"] + 1, "nan_reset": bad, "contact_full": full,
                 "slot_present": info["slot_present"] & finite,
                 "slot_uid": jnp.where(bad, -1, info["slot_uid"])}

@@ -151,3 +151,45 @@ def test_camera_hook_in_obs():
     assert s.obs["depth"].shape == (16, 24) and s.info["obj_id"].shape == (16, 24)
     assert int(np.asarray(s.obs["rgb"]).std() > 0)  # an image, not a constant fill
     assert "rgb" not in base.reset(jax.random.PRNGKey(0)).obs
+
+
+def test_warp_impl_steps_under_vmap_and_resets_only_the_nan_env():
+    """impl="warp" (MJX-Warp, on the CPU where no GPU is present): the batched env steps under
+    vmap + scan, a NaN env is reset alone (the others' physics bit-equal to an unpoisoned run),
+    and a resting block tracks the JAX impl's trajectory."""
+    pytest.importorskip("warp")
+    from mujoco import mjx
+
+    from sim_mjx.config import SimConfig
+    from sim_mjx.env import DualArmEnv
+    try:
+        wenv = DualArmEnv(SimConfig(num_slots=4, impl="warp"))
+        mjx.make_data(wenv.scene.model, impl="warp")
+    except Exception as e:  # warp importable but no device it can run on
+        pytest.skip(f"warp impl unavailable here: {e}")
+    cid = objects.class_id("red_block")
+    pos = np.tile([0.0, 0.3, 0.026], (w.BATCH, 1)).astype(np.float32)
+    quat = np.tile([1.0, 0, 0, 0], (w.BATCH, 1)).astype(np.float32)
+
+    @jax.jit
+    def run(states, actions):
+        return jax.lax.scan(lambda s, a: (jax.vmap(wenv.step)(s, a), None), states, actions)[0]
+    s = jax.jit(jax.vmap(wenv.reset))(jax.random.split(jax.random.PRNGKey(0), w.BATCH))
+    s = jax.jit(jax.vmap(wenv.place_object, in_axes=(0, None, None, 0, 0)))(s, 2, cid, pos, quat)
+    acts = jnp.asarray(w.home_actions())
+    s = run(s, acts)
+    clean = run(s, acts)
+    poisoned = s.replace(pipeline_state=s.pipeline_state.replace(qpos=s.pipeline_state.qpos.at[1, 3].set(jnp.nan)))
+    out = run(poisoned, acts)
+    assert np.asarray(out.metrics["nan_resets"]).tolist() == [0, 1, 0, 0]
+    assert np.isfinite(np.asarray(out.pipeline_state.qpos)).all()
+    assert not bool(out.info["slot_present"][1].any()) and bool(out.info["slot_present"][0, 2])
+    for e in (0, 2, 3):
+        np.testing.assert_array_equal(np.asarray(out.pipeline_state.qpos[e]), np.asarray(clean.pipeline_state.qpos[e]))
+    np.testing.assert_allclose(out.obs["proprio"][1], wenv.scene.home_qpos14, atol=2e-3)
+    # the same two chunks in the JAX impl: the arms hold home, the block rests (float32, two solvers)
+    js = w.reset()
+    js = w.place(js, 2, cid, pos, quat)
+    js, _ = w.run_chunk(js, w.home_actions())
+    js, _ = w.run_chunk(js, w.home_actions())
+    np.testing.assert_allclose(np.asarray(clean.pipeline_state.qpos), np.asarray(js.pipeline_state.qpos), atol=1e-3)
