@@ -114,6 +114,24 @@ def test_bench_build_bad_flags_are_named(capsys, flags, named):
     assert named in err and "Traceback" not in err
 
 
+def test_bench_speedup_is_against_the_first_variant_of_each_group():
+    from eval.bench.common import add_speedups
+    rows = [{"column": "physics", "batch": 64, "ms": 20.0}, {"column": "physics", "batch": 64, "ms": 10.0},
+            {"column": "expert", "batch": 64, "ms": 30.0}, {"column": "physics", "batch": 8, "ms": 4.0},
+            {"column": "expert", "batch": 64, "ms": 40.0}]
+    add_speedups(rows, "ms", ("column", "batch"))
+    assert [r["speedup"] for r in rows] == [1.0, 2.0, 1.0, 1.0, 0.75]
+
+
+@pytest.mark.parametrize("flags, named", [(["--solver", "Newton,PGS"], "--solver"),
+                                          (["--contact-budget", "64-16"], "--contact-budget")])
+def test_bench_sim_bad_flags_are_named(capsys, flags, named):
+    from eval.bench import main
+    assert main(["sim", "--columns", "physics", *flags]) == 1
+    err = capsys.readouterr().err
+    assert named in err and "Traceback" not in err
+
+
 def _real_device_oom(*_a, **_k):
     """XLA's own out-of-memory error: a 4 TiB buffer (fails at allocation, nothing is touched)."""
     import jax

@@ -74,3 +74,16 @@ def write_results(out_dir: str | Path, name: str, rows: Sequence[dict[str, Any]]
             w.write(r, hardware=hw, bench=name)
     print(text)
     return out / f"{name}.md"
+
+
+def add_speedups(rows: list[dict], key: str, group: tuple[str, ...]) -> None:
+    """rows[i]["speedup"] = `key` (a time) of the first row with the same `group` values / this row's.
+
+    The side-by-side ratio of a bench table: the first variant listed (e.g. the first --attention
+    value, the first --contact-budget) is 1.
+    """
+    first: dict = {}
+    for r in rows:
+        g = tuple(r[c] for c in group)
+        first.setdefault(g, r[key])
+        r["speedup"] = first[g] / r[key]

@@ -30,6 +30,8 @@ import statistics
 
 import numpy as np
 
+from eval.bench.common import add_speedups
+
 HELP = "model speed: train tokens/s + MFU (small, base) and pi05 one-decision latency"
 
 # Peak dense bf16 FLOP/s by device kind (vendor datasheets, no sparsity).
@@ -193,15 +195,6 @@ def check_attention_here(cfg, flag: str = "--attention") -> None:
     from models import layers as L
     for h in (cfg.head_dim, cfg.vit_width // cfg.vit_heads):
         L.resolve_attention(cfg.attention_impl, cfg.compute_dtype, h, field=f"{flag} ({cfg.name})")
-
-
-def add_speedups(rows: list[dict], key: str, group: tuple[str, ...]) -> None:
-    """speedup = time of the group's first row (first --attention value) / this row's time."""
-    first: dict = {}
-    for r in rows:
-        g = tuple(r[c] for c in group)
-        first.setdefault(g, r[key])
-        r["speedup"] = first[g] / r[key]
 
 
 def bench_train(cfg, batch, text_len, repeats, warmup, peak, profile_dir=None, profile_calls=3):

@@ -13,7 +13,8 @@ A tick is one 50 Hz control step (`substeps` physics steps). `--contact-budget`
 times the MJX columns under several contact budgets in one run (points/pairs:
 `sim.max_contact_points` / `sim.max_geom_pairs`, 0/0 = every contact slot), and
 `--jacobian` under several MJX Jacobian layouts (`sim.mjx_jacobian`), `--solver` under
-several constraint solvers (`sim.solver`).
+several constraint solvers (`sim.solver`); `speedup` is each MJX row's rate over the first
+variant listed at the same column and batch.
 """
 from __future__ import annotations
 
@@ -220,7 +221,7 @@ def run(args: argparse.Namespace) -> int:
     import jax
 
     from arms_jax.plumbing import compile_cache
-    from eval.bench.common import write_results
+    from eval.bench.common import add_speedups, write_results
     from sim_mjx.config import SimConfig
     compile_cache.enable()  # first compiles of the world take minutes on a small CPU
     columns = _csv(args.columns, COLUMNS, "--columns")
@@ -252,7 +253,10 @@ def run(args: argparse.Namespace) -> int:
             for kin in _csv(args.cpu_kinematics, ("host", "jax"), "--cpu-kinematics"):
                 rows += _time_c_expert(b, kin, args)
                 print(rows[-2], rows[-1], sep="\n", flush=True)
-    cols = ("impl", "column", "batch", "budget", "jacobian", "solver", "ticks_per_s", "ms_per_tick", "compile_s", "ratio", "error")
+    # side by side: each MJX row against the first variant listed (impl, budget, layout, solver)
+    add_speedups([r for r in rows if r["impl"] in impls and r.get("ms_per_tick")], "ms_per_tick", ("column", "batch"))
+    cols = ("impl", "column", "batch", "budget", "jacobian", "solver", "ticks_per_s", "ms_per_tick", "compile_s", "speedup",
+            "ratio", "error")
     rows = [{c: r.get(c, "") for c in cols} for r in rows]
     write_results(args.out, "sim", rows, header=f"ticks per call {args.ticks}, num_slots {args.num_slots}, "
                   "camera 64x64 (SimConfig defaults)\n")

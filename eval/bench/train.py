@@ -192,7 +192,8 @@ def run(args: argparse.Namespace) -> int:
     from arms_jax.plumbing import compile_cache
 
     from eval.bench.common import int_list, write_results
-    from eval.bench.model import add_speedups, attention_list, check_attention_here, check_remat_policy
+    from eval.bench.common import add_speedups
+    from eval.bench.model import attention_list, check_attention_here, check_remat_policy
     attns = attention_list(args.attention)
     check_remat_policy(args.remat_policy)
     items = [p.strip() for p in args.presets.split(",") if p.strip()]
