@@ -25,7 +25,8 @@ class SimConfig:
     impl: str = one_of("jax", ("jax", "warp"))
     ctrl_dt: float = ranged(0.02, lo=0.0, lo_open=True)
     physics_dt: float = ranged(0.005, lo=0.0, hi=0.02, lo_open=True)
-    # The constraint solver (MJCF option/solver, both backends): MJX implements Newton and CG.
+    # The constraint solver (MJCF option/solver, both backends): MJX implements Newton and CG. CG at
+    # 4 iterations loses every grasp (docs/BENCHMARKS.md "The constraint solver and a tighter budget").
     solver: str = one_of("Newton", ("Newton", "CG"))
     solver_iterations: int = ranged(4, lo=1, hi=100)
     ls_iterations: int = ranged(6, lo=1, hi=100)

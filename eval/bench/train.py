@@ -191,8 +191,7 @@ def run(args: argparse.Namespace) -> int:
     from arms_jax import config
     from arms_jax.plumbing import compile_cache
 
-    from eval.bench.common import int_list, write_results
-    from eval.bench.common import add_speedups
+    from eval.bench.common import add_speedups, int_list, write_results
     from eval.bench.model import attention_list, check_attention_here, check_remat_policy
     attns = attention_list(args.attention)
     check_remat_policy(args.remat_policy)
