@@ -58,3 +58,14 @@ def remove(states, slot: int):
 
 def home_actions(n: int = CHUNK) -> np.ndarray:
     return np.tile(env().scene.home_qpos14.astype(np.float32), (n, BATCH, 1))
+
+
+def warp_model_or_skip(model):
+    """The MJX-Warp model of `model`; skips the test only where warp is absent or has no device to run on."""
+    import pytest
+    pytest.importorskip("warp")
+    from mujoco import mjx
+    try:
+        return mjx.put_model(model, impl="warp")
+    except RuntimeError as e:  # warp present but no device it can run on
+        pytest.skip(f"warp impl unavailable here: {e}")

@@ -157,16 +157,10 @@ def test_warp_impl_steps_under_vmap_and_resets_only_the_nan_env():
     """impl="warp" (MJX-Warp, on the CPU where no GPU is present): the batched env steps under
     vmap + scan, a NaN env is reset alone (the others' physics bit-equal to an unpoisoned run),
     and a resting block tracks the JAX impl's trajectory."""
-    pytest.importorskip("warp")
-    from mujoco import mjx
-
     from sim_mjx.config import SimConfig
     from sim_mjx.env import DualArmEnv
-    try:
-        wenv = DualArmEnv(SimConfig(num_slots=4, impl="warp"))
-        mjx.make_data(wenv.scene.model, impl="warp")
-    except Exception as e:  # warp importable but no device it can run on
-        pytest.skip(f"warp impl unavailable here: {e}")
+    w.warp_model_or_skip(w.env().scene.model)    # the same MJCF as a num_slots=4 warp env's
+    wenv = DualArmEnv(SimConfig(num_slots=4, impl="warp"))
     cid = objects.class_id("red_block")
     pos = np.tile([0.0, 0.3, 0.026], (w.BATCH, 1)).astype(np.float32)
     quat = np.tile([1.0, 0, 0, 0], (w.BATCH, 1)).astype(np.float32)

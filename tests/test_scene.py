@@ -119,12 +119,8 @@ def test_solver_reaches_both_backends():
 
 
 def test_loads_in_mjx_warp(scene):
-    pytest.importorskip("warp")
-    from mujoco import mjx
-    try:
-        mx = mjx.put_model(scene.model, impl="warp")
-    except RuntimeError as e:  # warp present but no device it can run on
-        pytest.skip(f"warp impl unavailable here: {e}")
+    import arms_world
+    mx = arms_world.warp_model_or_skip(scene.model)
     assert mx.nv == scene.model.nv
 
 
