@@ -194,12 +194,18 @@ def _plan_order(families: Sequence[str], episodes: int) -> dict[tuple[str, int],
 
 def _complete_stats(out: Path, row: str, logs: list, families: Sequence[str], episodes: int) -> Optional[dict]:
     """The saved run statistics of `row` (logs/<row>.stats.json, else just its episode count) when its
-    planned `logs` are all there, else None (the row must run)."""
+    planned `logs` are all there, else None (the row must run). `episodes` is always the logs' count:
+    a run cut after its last batch's logs were appended but before it saved its statistics leaves
+    those of an earlier, shorter run, and then `stats_over_episodes` says how many episodes its
+    throughput, wall time and NaN / contact counts cover."""
     import json
     if len(logs) != len(families) * episodes:
         return None
     stats_path = out / "logs" / f"{slug(row)}.stats.json"
-    return json.loads(stats_path.read_text()) if stats_path.exists() else {"episodes": len(logs)}
+    saved = json.loads(stats_path.read_text()) if stats_path.exists() else {}
+    if saved.get("episodes", len(logs)) != len(logs):
+        saved["stats_over_episodes"] = saved["episodes"]
+    return {**saved, "episodes": len(logs)}
 
 
 def planned_logs(out: Path, row: str, families: Sequence[str], episodes: int, ticks: int) -> list:

@@ -109,6 +109,24 @@ def test_an_interrupted_row_resumes_with_the_episodes_it_kept(tmp_path, monkeypa
     assert extra[suites.baselines.ORACLE]["resumed_with"] == 2 and extra[suites.baselines.ORACLE]["episodes"] == 6
     assert cut.read_text() == whole
 
+    # a finished run of 1 episode per family saves its statistics; the run growing it to 3 is cut right
+    # after its last batch's logs (all 6 planned episodes kept, its statistics never saved): a resume
+    # reads the row back, counting the 6 episodes it has, and says the saved figures cover 2
+    st1 = suites._setup(cfg, None, 1, (suites.baselines.ORACLE,), None, 2, 1000, ("A", "C"))
+    ran.clear()
+    suites._evaluate_rows(st1, tmp_path / "grown", ("A", "C"), None)
+    kill["after"] = 6                 # 2 episodes of the first run + the 4 it adds
+    with pytest.raises(KeyboardInterrupt):
+        suites._evaluate_rows(st, tmp_path / "grown", ("A", "C"), None, resume=True)
+    grown = tmp_path / "grown" / "logs" / "oracle_human.jsonl"
+    assert sorted(grown.read_text().splitlines()) == sorted(whole.splitlines())   # appended, not yet in plan order
+    ran.clear()
+    _, extra, _, _ = suites._evaluate_rows(st, tmp_path / "grown", ("A", "C"), None, resume=True)
+    assert ran == [] and extra[suites.baselines.ORACLE]["read_back"]
+    assert extra[suites.baselines.ORACLE]["episodes"] == 6 and extra[suites.baselines.ORACLE]["stats_over_episodes"] == 2
+    _, extra, _, _ = suites._evaluate_rows(st, tmp_path / "cut", ("A", "C"), None, resume=True)
+    assert extra[suites.baselines.ORACLE]["episodes"] == 6 and "stats_over_episodes" not in extra[suites.baselines.ORACLE]
+
 
 @pytest.mark.slow   # about 2 min cold; the parts are checked fast in test_policy / test_baselines
 def test_switchable_rows_as_one_rollout_equal_the_rows_run_alone(tmp_path):
