@@ -19,10 +19,12 @@ output of a batched rollout), store it with `to_json` / `from_json`.
 """
 from __future__ import annotations
 
+import base64
 import dataclasses
 import json
 import os
 import warnings
+import zlib
 from pathlib import Path
 from typing import Any, Mapping, NamedTuple, Optional, Sequence
 
@@ -325,22 +327,42 @@ def from_batch(specs: Sequence[EpisodeSpec], arrays: Mapping[str, Any], *, ctrl_
 
 # ---------------------------------------------------------------- JSON
 
-def _enc_array(a: np.ndarray) -> dict:
+FORMAT = "arms-rollout-log/2"
+# /1 stored each array as a JSON number list ("data"), about 170 KB per 1300-tick episode, most of it
+# float reprs; /2 stores its little-endian bytes, zlib-compressed and base64-encoded ("zlib"), which is
+# bit-exact too, ~10x smaller and much faster to write and parse. Both are read.
+FORMATS = ("arms-rollout-log/1", FORMAT)
+
+
+def _enc_array_v1(a: np.ndarray) -> dict:
     return {"dtype": a.dtype.name, "shape": list(a.shape), "data": a.ravel().tolist()}
+
+
+def _enc_array(a: np.ndarray) -> dict:
+    raw = np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")).tobytes()
+    return {"dtype": a.dtype.name, "shape": list(a.shape),
+            "zlib": base64.b64encode(zlib.compress(raw, 1)).decode("ascii")}
 
 
 def _dec_array(d: Mapping, field: str) -> np.ndarray:
     try:
+        if "zlib" in d:
+            dtype = np.dtype(d["dtype"])
+            raw = zlib.decompress(base64.b64decode(d["zlib"], validate=True))
+            return np.frombuffer(raw, dtype.newbyteorder("<")).astype(dtype).reshape(d["shape"])
         return np.asarray(d["data"], dtype=d["dtype"]).reshape(d["shape"])
-    except (KeyError, TypeError, ValueError) as e:
-        raise DataError(f"rollout_log.{field}: expected {{dtype, shape, data}}, got {e}") from None
+    except (KeyError, TypeError, ValueError, zlib.error) as e:   # binascii.Error is a ValueError
+        raise DataError(f"rollout_log.{field}: expected {{dtype, shape, zlib}} (or /1's data), got {e}") from None
 
 
-def to_dict(log: RolloutLog) -> dict:
-    """JSON-able dict of the log (served actions included for readers; re-derived on load)."""
+def to_dict(log: RolloutLog, fmt: str = FORMAT) -> dict:
+    """JSON-able dict of the log (served actions included for readers; re-derived on load). `fmt`: one
+    of `FORMATS` (the older is kept for files that older readers must open)."""
+    require(fmt in FORMATS, "rollout_log.format", " or ".join(map(repr, FORMATS)), fmt, DataError)
+    enc = _enc_array if fmt == FORMAT else _enc_array_v1
     s = log.spec
     return {
-        "format": "arms-rollout-log/1",
+        "format": fmt,
         "spec": {"family": s.family, "episode": s.episode,
                  "objects": [list(o) for o in s.objects],
                  "foreground": None if s.foreground is None else
@@ -348,7 +370,7 @@ def to_dict(log: RolloutLog) -> dict:
                  "guards": [g._asdict() | {"allowed_arms": list(g.allowed_arms)} for g in s.guards],
                  "recalls": [q._asdict() for q in s.recalls]},
         "ctrl_dt": log.ctrl_dt, "settle_ticks": log.settle_ticks, "memory_tick": log.memory_tick,
-        "arrays": {k: _enc_array(getattr(log, k)) for k in _ARRAYS if getattr(log, k) is not None},
+        "arrays": {k: enc(getattr(log, k)) for k in _ARRAYS if getattr(log, k) is not None},
         "claims": None if log.claims is None else [list(c) for c in log.claims],
         "served": [list(a) for a in log.served],
     }
@@ -356,8 +378,9 @@ def to_dict(log: RolloutLog) -> dict:
 
 def from_dict(d: Mapping) -> RolloutLog:
     """Inverse of `to_dict`; raises DataError if the stored served actions disagree with the arrays."""
-    require(isinstance(d, Mapping) and d.get("format") == "arms-rollout-log/1", "rollout_log.format",
-            "'arms-rollout-log/1'", d.get("format") if isinstance(d, Mapping) else type(d).__name__, DataError)
+    require(isinstance(d, Mapping) and d.get("format") in FORMATS, "rollout_log.format",
+            " or ".join(map(repr, FORMATS)), d.get("format") if isinstance(d, Mapping) else type(d).__name__,
+            DataError)
     try:
         s = d["spec"]
         fg = s["foreground"]
@@ -374,15 +397,15 @@ def from_dict(d: Mapping) -> RolloutLog:
                          memory_tick=d["memory_tick"], claims=claims, **arrays)
         stored = tuple(ServedAction(*a) for a in d.get("served", []))
     except (KeyError, TypeError) as e:
-        raise DataError(f"rollout_log: expected the fields of arms-rollout-log/1, got an error: {e!r}") from None
+        raise DataError(f"rollout_log: expected the fields of {FORMAT}, got an error: {e!r}") from None
     require(stored == log.served, "rollout_log.served", "served actions derivable from the stored arrays",
             f"{len(stored)} stored vs {len(log.served)} derived (log edited or corrupt)", DataError)
     return log
 
 
-def to_json(log: RolloutLog) -> str:
+def to_json(log: RolloutLog, fmt: str = FORMAT) -> str:
     """One-line JSON (one log per line makes a JSONL file of episodes)."""
-    return json.dumps(to_dict(log), separators=(",", ":"))
+    return json.dumps(to_dict(log, fmt), separators=(",", ":"))
 
 
 def from_json(text: str) -> RolloutLog:

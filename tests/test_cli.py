@@ -123,6 +123,28 @@ def test_bench_speedup_is_against_the_first_variant_of_each_group():
     assert [r["speedup"] for r in rows] == [1.0, 2.0, 1.0, 1.0, 0.75]
 
 
+def test_bench_logs_times_every_format_on_the_same_logs(tmp_path, capsys):
+    """Both formats round-trip the same synthetic logs (the bench asserts it), the /2 file is smaller,
+    and --logs reads a real logs file; a missing one is a one-line error naming the flag."""
+    import json
+
+    from eval.bench import main
+    assert main(["logs", "--episodes", "4", "--ticks", "300", "--repeats", "1", "--out", str(tmp_path)]) == 0
+    rows = [json.loads(line) for line in (tmp_path / "logs.jsonl").read_text().splitlines()]
+    assert [r["format"] for r in rows] == ["arms-rollout-log/1", "arms-rollout-log/2"]
+    assert rows[1]["MB"] < rows[0]["MB"] and rows[0]["speedup"] == 1.0
+    from eval.bench.logs import synthetic_log
+    from eval.rollout_log import write_jsonl
+    write_jsonl(tmp_path / "row.jsonl", [synthetic_log(0, 50, 3)])
+    assert main(["logs", "--logs", str(tmp_path / "row.jsonl"), "--episodes", "3", "--repeats", "1",
+                 "--out", str(tmp_path / "b")]) == 0
+    assert "1 logs of" in (tmp_path / "b" / "logs.md").read_text()
+    capsys.readouterr()
+    assert main(["logs", "--logs", str(tmp_path / "none.jsonl")]) == 1
+    err = capsys.readouterr().err
+    assert "--logs" in err and "Traceback" not in err
+
+
 @pytest.mark.parametrize("flags, named", [(["--solver", "Newton,PGS"], "--solver"),
                                           (["--contact-budget", "64-16"], "--contact-budget")])
 def test_bench_sim_bad_flags_are_named(capsys, flags, named):

@@ -74,6 +74,34 @@ def test_json_round_trip_is_exact():
     assert rl.to_json(back) == text
 
 
+def test_both_formats_round_trip_exactly_and_the_old_one_is_still_read():
+    """/1 (number lists) and /2 (zlib bytes) store the same log bit for bit; a /1 file written before
+    /2 existed reads back to the same log, and /2 is the smaller of the two."""
+    log = _full_log()
+    old, new = (rl.to_json(log, fmt) for fmt in rl.FORMATS)
+    assert json.loads(old)["format"] == "arms-rollout-log/1" and json.loads(new)["format"] == rl.FORMAT
+    assert "data" in json.loads(old)["arrays"]["slot_obj"] and "zlib" in json.loads(new)["arrays"]["slot_obj"]
+    a, b = rl.from_json(old), rl.from_json(new)
+    for name in ("arm_distance", "arm_speed", "primitive", "slot_obj", "containment", "held_by"):
+        x, y, z = getattr(log, name), getattr(a, name), getattr(b, name)
+        assert x.dtype == y.dtype == z.dtype and x.tobytes() == y.tobytes() == z.tobytes(), name
+    assert a.served == b.served == log.served and rl.to_json(a) == rl.to_json(b) == new
+    assert len(new) < len(old)
+    with pytest.raises(DataError, match="rollout_log.format"):
+        rl.to_json(log, "arms-rollout-log/9")
+
+
+def test_a_corrupt_array_payload_names_the_field():
+    d = json.loads(rl.to_json(_full_log()))
+    d["arrays"]["held_by"]["zlib"] = d["arrays"]["held_by"]["zlib"][:-8] + "AAAAAAAA"   # bytes, not a stream
+    with pytest.raises(DataError, match="rollout_log.held_by"):
+        rl.from_dict(d)
+    d = json.loads(rl.to_json(_full_log()))
+    d["arrays"]["arm_speed"]["shape"] = [7, 2]                                          # wrong length
+    with pytest.raises(DataError, match="rollout_log.arm_speed"):
+        rl.from_dict(d)
+
+
 def test_json_rejects_edited_or_foreign_files():
     d = json.loads(rl.to_json(_full_log()))
     d["served"][0][3] = TRAY                      # claim the cup went to the tray

@@ -317,7 +317,7 @@ def test_rows_on_their_own_weights_run_as_model_blocks_equal_to_alone(tmp_path):
             assert dx == dy and ax.keys() == ay.keys(), a.name
             for name in ax:
                 if ax[name]["dtype"].startswith("float"):
-                    np.testing.assert_allclose(ay[name]["data"], ax[name]["data"], atol=1e-5, err_msg=name)
+                    np.testing.assert_allclose(getattr(y, name), getattr(x, name), atol=1e-5, err_msg=name)
                 else:
                     assert ax[name] == ay[name], (a.name, name)
         np.testing.assert_array_equal(st1["records"]["backbone_called"], stats[k]["records"]["backbone_called"])
