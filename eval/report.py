@@ -213,9 +213,19 @@ def write_report(out_dir: str | Path, results: Mapping[str, dict], probe: Option
     if extra:
         parts.append("\n## Run statistics\n")
         keys = sorted({k for v in extra.values() for k in v})
+        # a long text several rows share (the rows of one rollout) is named once, below the table
+        names: dict[str, str] = {}
+        for v in extra.values():
+            for k in keys:
+                x = v.get(k)
+                if isinstance(x, str) and len(x) > 40:
+                    names.setdefault(x, f"[{len(names) + 1}]")
+        cell = lambda x: names.get(x, _cell(x)) if isinstance(x, str) else _cell(x)  # noqa: E731
         parts.append("| Method | " + " | ".join(keys) + " |\n|---|" + "---:|" * len(keys) + "\n")
         for name, v in extra.items():
-            parts.append(f"| {name} | " + " | ".join(_cell(v.get(k)) for k in keys) + " |\n")
+            parts.append(f"| {name} | " + " | ".join(cell(v.get(k)) for k in keys) + " |\n")
+        if names:
+            parts.append("\n" + "".join(f"{label} {text}\n\n" for text, label in names.items()))
     parts.append("\n## Plots\n\n![metrics](metrics_bars.png)\n\n![EAS per family](eas_by_family.png)\n")
     if videos:
         parts.append("\n## Videos\n\n" + "\n".join(f"* [{Path(v).name}]({Path(v).name})" for v in videos) + "\n")

@@ -171,3 +171,17 @@ def test_long_report_retention_and_bounded_memory(tmp_path):
     assert over["memory_final_mean"] == 6.0 and over["suite"] == "long"
     img = cv2.imread(str(tmp_path / "memory_over_time.png"))
     assert img is not None and img.shape[1] > 300
+
+
+def test_run_statistics_name_a_shared_long_text_once(tmp_path):
+    """The rows of one rollout share its long group name: the table shows a short label and the
+    text appears once below it; short values stay in their cells."""
+    sc = Scene(300).stow(LEFT, 1, 50, 150, BOX, 152)
+    log = sc.log("A", foreground=FG)
+    group = "ARMS + Fixed-rate VLA (sliding window) + MemoryVLA + SwitchVLA"
+    extra = {r: {"rollout_group": group, "wall_s": 1.5, "device": "cpu"} for r in ("ARMS", "MemoryVLA")}
+    text = report.write_report(tmp_path, {r: summarize([log]) for r in extra}, extra=extra).read_text()
+    stats = text[text.index("## Run statistics"):text.index("## Plots")]
+    assert "| ARMS | cpu | [1] | 1.5 |" in stats and "| MemoryVLA | cpu | [1] | 1.5 |" in stats
+    assert stats.count(group) == 1 and f"[1] {group}" in stats
+    assert json.loads((tmp_path / "metrics.jsonl").read_text().splitlines()[-1])["rollout_group"] == group
