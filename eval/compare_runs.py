@@ -53,8 +53,11 @@ SAME_STREAMS = ("split", "seed", "ticks per episode", "instructions")
 
 
 def run_meta(path: str | Path) -> dict[str, str]:
-    """The header bullets of the report.md beside the episodes file ({} without one)."""
-    rep = episodes_file(path).parent / "report.md"
+    """The header bullets of the report beside the episodes file ({} without one): report.md beside
+    episodes.jsonl, X_report.md beside X_episodes.jsonl (a run's files kept under a prefix)."""
+    f = episodes_file(path)
+    rep = f.with_name(f.name[: -len("episodes.jsonl")] + "report.md") if f.name.endswith("episodes.jsonl") \
+        else f.parent / "report.md"
     if not rep.is_file():
         return {}
     meta = {}
@@ -73,7 +76,7 @@ def check_same_streams(a: str | Path, b: str | Path) -> None:
     ma, mb = run_meta(a), run_meta(b)
     differ = [f"{k} {ma[k]!r} vs {mb[k]!r}" for k in SAME_STREAMS if k in ma and k in mb and ma[k] != mb[k]]
     if differ:
-        raise ConfigError(f"arms compare: {a} and {b} ran different streams ({'; '.join(differ)}): "
+        raise ConfigError(f"{a} and {b} ran different streams ({'; '.join(differ)}): "
                           f"their episodes cannot be paired")
 
 
@@ -85,7 +88,7 @@ def compare_runs(a: Mapping[str, Mapping], b: Mapping[str, Mapping],
     if pairs is None:
         pairs = [(r, r) for r in a if r in b]
         if not pairs:
-            raise ConfigError(f"arms compare: the two runs share no row (A: {', '.join(a)}; B: {', '.join(b)}); "
+            raise ConfigError(f"the two runs share no row (A: {', '.join(a)}; B: {', '.join(b)}); "
                               f"name them with --row / --row-b")
     rows = []
     for ra, rb in pairs:
@@ -95,7 +98,7 @@ def compare_runs(a: Mapping[str, Mapping], b: Mapping[str, Mapping],
                                   f"(it has {', '.join(run)})")
         common = sorted(set(a[ra]) & set(b[rb]))
         if not common:
-            raise ConfigError(f"arms compare: {ra!r} of A and {rb!r} of B ran no episode in common")
+            raise ConfigError(f"{ra!r} of A and {rb!r} of B ran no episode in common")
         va, vb = {k: a[ra][k] for k in common}, {k: b[rb][k] for k in common}
         c = compare(va, vb)
         n = len(common)

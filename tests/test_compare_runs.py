@@ -52,6 +52,12 @@ def test_cli_writes_the_table_and_jsonl_and_refuses_other_streams(tmp_path, caps
     _write(tmp_path / "s1", v, {"split": "train", "seed": "0"})
     with pytest.raises(ConfigError, match="split 'heldout' vs 'train'"):
         cr.check_same_streams(tmp_path / "a", tmp_path / "s1")
+    kept = tmp_path / "kept"                          # a run's files kept under a prefix
+    kept.mkdir()
+    (kept / "run1_episodes.jsonl").write_text((tmp_path / "s1" / "episodes.jsonl").read_text())
+    (kept / "run1_report.md").write_text((tmp_path / "s1" / "report.md").read_text())
+    with pytest.raises(ConfigError, match="split 'heldout' vs 'train'"):
+        cr.check_same_streams(tmp_path / "a", kept / "run1_episodes.jsonl")
     assert arms_main(["compare", str(tmp_path / "a"), str(tmp_path / "s1")]) == 1
     assert "ran different streams" in capsys.readouterr().err
     assert arms_main(["compare", str(tmp_path / "a"), str(tmp_path / "b"), "--row-b", "ARMS"]) == 1
