@@ -7,6 +7,7 @@ McNemar p-value (the binomial test of those discordant episodes against a fair c
 is far sharper than comparing two EAS rates with their independent standard errors.
 
     compare(ref_eas, other_eas) -> {"episodes", "ref_only", "other_only", "both", "neither", "diff", "p"}
+    wilson_interval(k, n) -> (lo, hi)   one rate's 95 % interval (the error bars of the EAS plot)
 
 `ref_eas` / `other_eas` map (family, episode) to that episode's EAS verdict, as
 `eval.metrics.summarize(...)["eas_by_episode"]` gives them.
@@ -30,6 +31,21 @@ def mcnemar_p(ref_only: int, other_only: int) -> float:
         return 1.0
     tail = sum(comb(n, i) for i in range(k + 1))
     return min(1.0, 2.0 * tail / 2.0 ** n)
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a success rate k / n (95 % at z = 1.96), as fractions in [0, 1]; it
+    stays inside [0, 1] and is not degenerate at k = 0 or k = n, unlike the normal approximation.
+    (0.0, 1.0) when n = 0."""
+    k, n = int(successes), int(n)
+    if n < 0 or not 0 <= k <= max(n, 0):
+        raise ConfigError(f"wilson_interval: expected 0 <= successes <= n, got {k} of {n}")
+    if n == 0:
+        return 0.0, 1.0
+    p, z2 = k / n, z * z
+    centre = (p + z2 / (2 * n)) / (1 + z2 / n)
+    half = z * (p * (1 - p) / n + z2 / (4 * n * n)) ** 0.5 / (1 + z2 / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def compare(ref: Mapping[Hashable, bool], other: Mapping[Hashable, bool]) -> dict:

@@ -136,9 +136,19 @@ def metric_bars_png(results: Mapping[str, dict]) -> bytes:
 
 
 def eas_by_family_png(results: Mapping[str, dict]) -> bytes:
-    """Grouped bars: EAS per family (A..D) and overall, one colour per row."""
+    """Grouped bars: EAS per family (A..D) and overall, one colour per row, each bar with its 95 %
+    Wilson interval over the episodes it counts (`paired.wilson_interval`)."""
     names = list(results)
     groups = FAMILIES + ("all",)
+
+    def bar(row: Optional[dict]) -> tuple[float, float, float]:   # value, and how far below / above it
+        if not row or row.get("EAS") is None:
+            return 0.0, 0.0, 0.0
+        v, n = row["EAS"], int(row.get("EAS_n") or 0)
+        if n == 0:
+            return v, 0.0, 0.0
+        lo, hi = paired.wilson_interval(round(v * n / 100.0), n)
+        return v, max(0.0, v - 100.0 * lo), max(0.0, 100.0 * hi - v)
 
     def draw(plt):
         fig, ax = plt.subplots(figsize=(1.6 + 1.2 * len(groups) * max(1, len(names)) / 4, 3.6))
@@ -146,8 +156,10 @@ def eas_by_family_png(results: Mapping[str, dict]) -> bytes:
         x = np.arange(len(groups))
         for i, n in enumerate(names):
             s = results[n]
-            vals = [(s["families"].get(f) or {}).get("EAS") for f in FAMILIES] + [s["overall"]["EAS"]]
-            ax.bar(x + i * width - 0.4 + width / 2, [v or 0.0 for v in vals], width, label=n)
+            bars = [bar(s["families"].get(f)) for f in FAMILIES] + [bar(s["overall"])]
+            ax.bar(x + i * width - 0.4 + width / 2, [b[0] for b in bars], width, label=n,
+                   yerr=np.array([[b[1] for b in bars], [b[2] for b in bars]]), error_kw={"elinewidth": 0.6,
+                                                                                       "capsize": 1.5})
         ax.set_xticks(x)
         ax.set_xticklabels(groups)
         ax.set_ylabel("EAS (%)")

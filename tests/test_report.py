@@ -185,3 +185,29 @@ def test_run_statistics_name_a_shared_long_text_once(tmp_path):
     assert "| ARMS | cpu | [1] | 1.5 |" in stats and "| MemoryVLA | cpu | [1] | 1.5 |" in stats
     assert stats.count(group) == 1 and f"[1] {group}" in stats
     assert json.loads((tmp_path / "metrics.jsonl").read_text().splitlines()[-1])["rollout_group"] == group
+
+
+def test_wilson_interval_closed_form_and_properties():
+    from eval.paired import wilson_interval
+    assert wilson_interval(0, 10) == pytest.approx((0.0, 0.2775), abs=1e-4)     # closed form, z = 1.96
+    assert wilson_interval(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
+    lo, hi = wilson_interval(10, 10)
+    assert hi == 1.0 and lo == pytest.approx(1 - wilson_interval(0, 10)[1], abs=1e-12)   # symmetric in k <-> n - k
+    for k, n in ((1, 3), (60, 150), (239, 600)):                                  # holds k / n, narrows with n
+        lo, hi = wilson_interval(k, n)
+        assert lo < k / n < hi
+        lo4, hi4 = wilson_interval(4 * k, 4 * n)
+        assert hi4 - lo4 < hi - lo
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+    from arms_jax.plumbing.errors import ConfigError
+    with pytest.raises(ConfigError, match="successes <= n"):
+        wilson_interval(4, 3)
+
+
+def test_eas_plot_draws_every_row_with_its_interval(tmp_path):
+    """The EAS-by-family plot renders rows with and without episodes in a family (n = 0: no bar)."""
+    sc = Scene(300).stow(LEFT, 1, 50, 150, BOX, 152)
+    results = {"X": summarize([sc.log("A", foreground=FG)]), "Y": summarize([sc.log("C", foreground=FG)])}
+    png = report.eas_by_family_png(results)
+    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and img.shape[0] > 100
