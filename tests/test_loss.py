@@ -204,6 +204,38 @@ def test_each_term_matches_a_float64_reference(setup):
     assert m["flow"] > 0 and "retrieval" not in m
 
 
+def test_begin_ticks_weigh_in_the_pointer_terms_and_are_reported_alone(setup):
+    """train.pointer_begin_weight k: an arm's begin tick counts k times in the slot and dest terms
+    (float64 reference over the same logits); slot_begin / dest_begin are those terms on the begin
+    ticks alone, whatever k, and weigh nothing in the total."""
+    b = {k: (dict(v) if isinstance(v, dict) else v.copy()) for k, v in setup["batch"].items()}
+    lab = b["labels"] = {k: v.copy() for k, v in b["labels"].items()}
+    mode = lab["arm_mode"]
+    has = (lab["arm_dest"] >= 0) & b["valid"][:, None]
+    i, a = map(int, np.argwhere(has)[0])
+    mode[i, a] = 1                                  # one begin tick with a slot and a destination label
+    begin = (mode == 1) & b["valid"][:, None]
+    assert begin.sum() >= 1 and (has & ~begin).any()
+    _, _, lg = jax.device_get(setup["run"](setup["params"], b, setup["stats"]))
+    tables, params, stats, weights = setup["tables"], setup["params"], setup["stats"], setup["weights"]
+    run = jax.jit(lambda k: loss_lib.batch_loss(params, tables, weights, jax.random.PRNGKey(7), b, stats, 0.0,
+                                                begin_weight=k))
+    (_, m1), (t3, m3) = jax.device_get(run(1.0)), jax.device_get(run(3.0))
+    v = b["valid"].astype(np.float64)[:, None] * np.ones(2)
+    S = lab["slot_obj"].shape[1]
+    target = np.where(lab["arm_slot"] >= 0, lab["arm_slot"], S)
+    w3 = v * np.where(begin, 3.0, 1.0)
+    np.testing.assert_allclose(m3["slot"], _mean(_np_xent(lg["slot"], target), w3), rtol=1e-5)
+    np.testing.assert_allclose(m3["dest"], _mean(_np_xent(lg["dest"], lab["arm_dest"]), w3 * has), rtol=1e-5)
+    np.testing.assert_allclose(m1["dest"], _mean(_np_xent(lg["dest"], lab["arm_dest"]), v * has), rtol=1e-5)
+    for m in (m1, m3):
+        np.testing.assert_allclose(m["dest_begin"], _mean(_np_xent(lg["dest"], lab["arm_dest"]), v * begin * has),
+                                   rtol=1e-5)
+        np.testing.assert_allclose(m["slot_begin"], _mean(_np_xent(lg["slot"], target), v * begin), rtol=1e-5)
+    np.testing.assert_allclose(t3, sum(weights[t] * float(m3[t]) for t in loss_lib.TERMS), rtol=1e-6)
+    assert not set(loss_lib.DIAGNOSTICS) & set(weights)
+
+
 def test_slot_label_naming_an_empty_slot_is_skipped():
     lab = {"arm_slot": jnp.array([2, -1]), "arm_mode": jnp.array([1, 0])}
     t, w = B.slot_target(lab, jnp.array([5, 6, -1, 7]))

@@ -97,6 +97,10 @@ class TrainConfig:
     w_mode: float = ranged(0.5, lo=0.0)
     w_slot: float = ranged(0.5, lo=0.0)
     w_dest: float = ranged(0.5, lo=0.0)
+    # The weight of an arm's begin tick in the slot and dest terms (every other labelled tick: 1). The policy
+    # reads those heads only when a free arm begins; 1 trains them on every tick alike. Validation always
+    # reports them unweighted, and on the begin ticks alone (slot_begin, dest_begin).
+    pointer_begin_weight: float = ranged(1.0, lo=0.0)
     # Per sample, each droppable context segment (state, memory) is removed with this
     # probability, so one model can be evaluated with those segments ablated.
     context_dropout: float = ranged(0.1, lo=0.0, hi=1.0)

@@ -50,6 +50,10 @@ from models import arms_model, heads
 from train import batch as B
 
 TERMS = ("flow", "gate", "primitive", "collision", "mode", "slot", "dest")
+# Reported, not optimised: slot and destination CE on the begin ticks alone (labels.arm_mode = begin), the only
+# ticks whose choice the policy latches (arms_jax.policy.Policy.act); the terms above also count the ticks
+# an arm continues a task, where its object is in the state sentence and the image.
+DIAGNOSTICS = ("slot_begin", "dest_begin")
 
 
 def weights_of(train_cfg: Any) -> dict[str, float]:
@@ -65,12 +69,14 @@ def _ce(logits: jax.Array, label: jax.Array, ok: jax.Array, valid: jax.Array) ->
 
 
 def sample_terms(params: dict, tables: B.Tables, key: jax.Array, s: dict, dropout: float,
-                 switches: Optional[Switches] = None) -> dict[str, tuple[jax.Array, jax.Array]]:
-    """One (normalised) sample -> {term: (summed loss, weight)} (float32 scalars).
+                 switches: Optional[Switches] = None, begin_weight: float = 1.0
+                 ) -> dict[str, tuple[jax.Array, jax.Array]]:
+    """One (normalised) sample -> {term: (summed loss, weight)} (float32 scalars), TERMS and DIAGNOSTICS.
 
     A term's batch value is sum(loss) / sum(weight) over the batch. switches: the ablations of the
     model trained (default: the tables' policy config's); data, so models that differ only in them
-    share one program (train.step, several models).
+    share one program (train.step, several models). begin_weight (`train.pointer_begin_weight`): the
+    weight of an arm's begin tick in the slot and dest terms, every other labelled tick weighing 1.
     """
     pol = tables.policy
     mc = pol.model_cfg
@@ -106,15 +112,21 @@ def sample_terms(params: dict, tables: B.Tables, key: jax.Array, s: dict, dropou
     # the destination reads the labelled target's object token (teacher forcing of the pointer)
     dl = decision.decision_logits(params["decision"], prefix_out, c.mask, obj_start, obs.slot_uid >= 0,
                                   decision.slot_of_choice(target, obs.slot_uid.shape[0]))
-    out["slot"] = _ce(dl["slot"], target, w > 0, valid)
+    begin = m == heads.ARM_MODES.index("begin")                 # [2] the ticks the policy reads the pointer
+    w_ptr = valid * jnp.where(begin, jnp.asarray(begin_weight, jnp.float32), 1.0)
     d = lab["arm_dest"]
-    out["dest"] = _ce(dl["dest"], d, (d >= 0) & (d < decision.NUM_DEST), valid)
+    d_ok = (d >= 0) & (d < decision.NUM_DEST)
+    out["slot"] = _ce(dl["slot"], target, w > 0, w_ptr)
+    out["dest"] = _ce(dl["dest"], d, d_ok, w_ptr)
+    out["slot_begin"] = _ce(dl["slot"], target, (w > 0) & begin, valid)
+    out["dest_begin"] = _ce(dl["dest"], d, d_ok & begin, valid)
     zero = jnp.zeros((), jnp.float32)
-    return {t: tuple(jnp.asarray(v, jnp.float32) for v in out.get(t, (zero, zero))) for t in TERMS}
+    return {t: tuple(jnp.asarray(v, jnp.float32) for v in out.get(t, (zero, zero))) for t in TERMS + DIAGNOSTICS}
 
 
 def batch_terms(params: dict, tables: B.Tables, key: jax.Array, batch: dict, norm: Mapping[str, Any],
-                dropout: float, switches: Optional[Switches] = None) -> dict[str, tuple[jax.Array, jax.Array]]:
+                dropout: float, switches: Optional[Switches] = None, begin_weight: float = 1.0
+                ) -> dict[str, tuple[jax.Array, jax.Array]]:
     """Batched loader arrays (leading axis B) -> {term: (summed loss [], summed weight [])} over the batch.
 
     `norm`: {"action", ...} NormStats (arrays); one PRNG key per sample is split from `key`.
@@ -122,21 +134,23 @@ def batch_terms(params: dict, tables: B.Tables, key: jax.Array, batch: dict, nor
     """
     params = {k: (jax.lax.stop_gradient(v) if k in B.FROZEN else v) for k, v in params.items()}
     keys = jax.random.split(key, batch["valid"].shape[0])
-    fn = lambda k, s: sample_terms(params, tables, k, B.normalize_sample(s, norm), dropout, switches)  # noqa: E731
+    fn = lambda k, s: sample_terms(params, tables, k, B.normalize_sample(s, norm), dropout, switches,  # noqa: E731
+                                   begin_weight)
     terms = jax.vmap(fn)(keys, batch)
-    return {t: (terms[t][0].sum(), terms[t][1].sum()) for t in TERMS}
+    return {t: (terms[t][0].sum(), terms[t][1].sum()) for t in TERMS + DIAGNOSTICS}
 
 
 def pooled(sums: Mapping[str, tuple[Any, Any]], weights: Mapping[str, float]) -> dict:
-    """{term: (loss sum, weight sum)} -> {term: sum / weight (0 without weight), "total": weighted sum}."""
-    metrics = {t: sums[t][0] / jnp.maximum(sums[t][1], 1.0) for t in TERMS}
+    """{term: (loss sum, weight sum)} -> {term: sum / weight (0 without weight), "total": weighted sum of
+    TERMS} (DIAGNOSTICS, where given, are pooled alike and weigh nothing)."""
+    metrics = {t: sums[t][0] / jnp.maximum(sums[t][1], 1.0) for t in TERMS + DIAGNOSTICS if t in sums}
     metrics["total"] = sum(weights[t] * metrics[t] for t in TERMS)
     return metrics
 
 
 def batch_loss(params: dict, tables: B.Tables, weights: Mapping[str, float], key: jax.Array,
                batch: dict, norm: Mapping[str, Any], dropout: float,
-               switches: Optional[Switches] = None) -> tuple[jax.Array, dict]:
+               switches: Optional[Switches] = None, begin_weight: float = 1.0) -> tuple[jax.Array, dict]:
     """Batched loader arrays (leading axis B) -> (total loss [], metrics {term: mean, "total"}); see batch_terms."""
-    metrics = pooled(batch_terms(params, tables, key, batch, norm, dropout, switches), weights)
+    metrics = pooled(batch_terms(params, tables, key, batch, norm, dropout, switches, begin_weight), weights)
     return metrics["total"], metrics

@@ -197,7 +197,8 @@ def make_steps(mcfg: ModelConfig, tcfg: Any, tables: B.Tables, mesh: Mesh, state
         # flow noise and dropout of every step as they were.
         batch = augment.augment_batch(tcfg, jax.random.fold_in(key, AUGMENT_STREAM), batch)
         grad_fn = jax.value_and_grad(loss_lib.batch_loss, has_aux=True)
-        (loss, metrics), grads = grad_fn(state.params, tables, weights, key, batch, norm, tcfg.context_dropout, sw)
+        (loss, metrics), grads = grad_fn(state.params, tables, weights, key, batch, norm, tcfg.context_dropout, sw,
+                                         tcfg.pointer_begin_weight)
         params, opt_state, stats = opt.update(grads, state.opt_state, state.params)
         ok = jnp.isfinite(loss) & jnp.isfinite(stats["grad_norm"])
         params, opt_state = _select(ok, (params, opt_state), (state.params, state.opt_state))
