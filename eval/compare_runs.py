@@ -102,8 +102,8 @@ def compare_runs(a: Mapping[str, Mapping], b: Mapping[str, Mapping],
         va, vb = {k: a[ra][k] for k in common}, {k: b[rb][k] for k in common}
         c = compare(va, vb)
         n = len(common)
-        rec = {"row_a": ra, "row_b": rb, "episodes": n, "eas_a": 100.0 * sum(va.values()) / n,
-               "eas_b": 100.0 * sum(vb.values()) / n, "diff": -c["diff"], "a_only": c["ref_only"],
+        rec = {"row_a": ra, "row_b": rb, "episodes": n, "eas_a": 100.0 * (c["ref_only"] + c["both"]) / n,
+               "eas_b": 100.0 * (c["other_only"] + c["both"]) / n, "diff": -c["diff"], "a_only": c["ref_only"],
                "b_only": c["other_only"], "both": c["both"], "p": c["p"],
                "only_in_a": len(a[ra]) - n, "only_in_b": len(b[rb]) - n}
         for fam in FAMILIES:

@@ -328,7 +328,7 @@ def from_batch(specs: Sequence[EpisodeSpec], arrays: Mapping[str, Any], *, ctrl_
 # ---------------------------------------------------------------- JSON
 
 FORMAT = "arms-rollout-log/2"
-# /1 stored each array as a JSON number list ("data"), about 170 KB per 1300-tick episode, most of it
+# /1 stored each array as a JSON number list ("data"), about 160 KB per 1300-tick episode, most of it
 # float reprs; /2 stores its little-endian bytes, zlib-compressed and base64-encoded ("zlib"), which is
 # bit-exact too, ~10x smaller and much faster to write and parse. Both are read.
 FORMATS = ("arms-rollout-log/1", FORMAT)
@@ -416,9 +416,9 @@ def from_json(text: str) -> RolloutLog:
     return from_dict(d)
 
 
-def write_jsonl(path: str | os.PathLike, logs: Sequence[RolloutLog]) -> Path:
-    """Write `logs` to `path`, one JSON log per line, atomically."""
-    return atomic_write_text(path, "".join(to_json(log) + "\n" for log in logs))
+def write_jsonl(path: str | os.PathLike, logs: Sequence[RolloutLog], fmt: str = FORMAT) -> Path:
+    """Write `logs` to `path`, one JSON log per line (format `fmt`), atomically."""
+    return atomic_write_text(path, "".join(to_json(log, fmt) + "\n" for log in logs))
 
 
 def append_jsonl_many(batches: Mapping[str | os.PathLike, Sequence[RolloutLog]]) -> None:

@@ -45,7 +45,7 @@ import jax
 import jax.numpy as jnp
 
 from arms_jax import decision
-from arms_jax.policy import Switches
+from arms_jax.policy import BEGIN, Switches
 from models import arms_model, heads
 from train import batch as B
 
@@ -112,7 +112,7 @@ def sample_terms(params: dict, tables: B.Tables, key: jax.Array, s: dict, dropou
     # the destination reads the labelled target's object token (teacher forcing of the pointer)
     dl = decision.decision_logits(params["decision"], prefix_out, c.mask, obj_start, obs.slot_uid >= 0,
                                   decision.slot_of_choice(target, obs.slot_uid.shape[0]))
-    begin = m == heads.ARM_MODES.index("begin")                 # [2] the ticks the policy reads the pointer
+    begin = m == BEGIN                                          # [2] the ticks the policy reads the pointer
     w_ptr = valid * jnp.where(begin, jnp.asarray(begin_weight, jnp.float32), 1.0)
     d = lab["arm_dest"]
     d_ok = (d >= 0) & (d < decision.NUM_DEST)

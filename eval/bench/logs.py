@@ -76,11 +76,10 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for fmt in rl.FORMATS:
             path = Path(tmp) / "row.jsonl"
-            text = lambda: "".join(rl.to_json(lg, fmt) + "\n" for lg in logs)   # noqa: E731
             best_w = best_r = float("inf")
             for _ in range(args.repeats):
                 t0 = time.perf_counter()
-                path.write_text(text())          # what write_jsonl does, atomic rename aside
+                rl.write_jsonl(path, logs, fmt)
                 best_w = min(best_w, time.perf_counter() - t0)
                 t0 = time.perf_counter()
                 back = rl.read_jsonl(path)
