@@ -46,8 +46,9 @@ class Teacher(NamedTuple):
 
     use_gate: replace the gate's on/off by `trigger` bool[N]; use_state: replace the
     embodied-state head's primitive i32[2] and collision bool; use_decision: replace
-    the backbone's per-arm mode i32[2] (models.heads.ARM_MODES), slot i32[2] (-1 none)
-    and dest i32[2] whenever the backbone runs. All flags are bool[] (traceable).
+    the backbone's per-arm mode i32[2] (models.heads.ARM_MODES) whenever the backbone
+    runs; use_target: replace its per-arm slot i32[2] (-1 none) and dest i32[2] the
+    same way. All flags are bool[] (traceable).
     """
     use_gate: jax.Array
     trigger: jax.Array
@@ -58,6 +59,7 @@ class Teacher(NamedTuple):
     mode: jax.Array
     slot: jax.Array
     dest: jax.Array
+    use_target: jax.Array
 
 
 class PolicyObs(NamedTuple):
@@ -89,7 +91,7 @@ def teacher(num_instr: int = streams.MAX_INSTR, trigger=None, primitive=None, co
                    primitive=z(primitive, (2,), jnp.int32), collision=z(collision, (), bool),
                    use_decision=jnp.asarray(mode is not None), mode=z(mode, (2,), jnp.int32),
                    slot=jnp.full((2,), -1, jnp.int32) if slot is None else jnp.asarray(slot, jnp.int32),
-                   dest=z(dest, (2,), jnp.int32))
+                   dest=z(dest, (2,), jnp.int32), use_target=jnp.asarray(slot is not None or dest is not None))
 
 
 # ----------------------------------------------------------------------------- instructions

@@ -353,12 +353,12 @@ class Policy:
         slot = decision.slot_of_choice(jnp.argmax(slot_logits, -1), self.num_slots)
         t = obs.teacher
         if t is not None:
-            mode, slot = (jnp.where(t.use_decision, a, b) for a, b in ((t.mode, mode), (t.slot, slot)))
+            mode, slot = jnp.where(t.use_decision, t.mode, mode), jnp.where(t.use_target, t.slot, slot)
         # the destination is read for the target actually taken
         dest_logits = decision.destination_logits(params["decision"], obj, pooled, slot)
         dest = jnp.argmax(dest_logits, -1).astype(jnp.int32)
         if t is not None:
-            dest = jnp.where(t.use_decision, t.dest, dest)
+            dest = jnp.where(t.use_target, t.dest, dest)
         ps = self._latch(ps, obs, mode, slot, dest, mode_logits, chunk)
         w = p["wake_reasons"]
         only_idle = w["idle"] & ~jnp.any(jnp.stack([v for k, v in w.items() if k != "idle"]))

@@ -28,9 +28,10 @@ the row's `Switches` to the agent as part of its params, and `policy_agent` reus
 its init/tick functions per (policy, split, instructions, controller), so rows that
 differ only in switches share one compiled rollout (eval.online caches per tick).
 Recognition→Controller is one more such row: its naive controller is in every
-policy program, forcing the decisions only of envs whose `naive_controller` flag
-is set (a select, so the other rows' logs are unchanged). The switches and that
-flag are the agent's per-env params (`Agent.per_env`), so such rows also run
+policy program, forcing the decisions only of envs whose `force` flags say so
+(a select, so the other rows' logs are unchanged); the diagnostic rows (FORCED)
+share one program with the shadow oracle as its controller. The switches and those
+flags are the agent's per-env params (`Agent.per_env`), so such rows also run
 together in one batch, each env with its row's settings (`online.evaluate_rows`).
 """
 from __future__ import annotations
@@ -73,12 +74,24 @@ ABLATIONS: dict[str, Callable[[PolicyConfig], PolicyConfig]] = {
 }
 ARMS, ORACLE = "ARMS", "Oracle / Human"
 TABLE2_ROWS = tuple(BASELINES) + (RECOGNITION_CONTROLLER, ARMS) + tuple(ABLATIONS) + (ORACLE,)
-# Diagnostic row (not in the default table): the ARMS policy with every module output forced to
-# what a shadow oracle, run on the same world, decides: the ceiling of the policy's wake logic,
-# latching and skill executor, i.e. what perfect heads would score. Needs no trained weights.
+# Diagnostic rows (not in the default table): the ARMS policy with module outputs forced to what a
+# shadow oracle, run on the same world, decides. With every output forced ("ARMS with oracle
+# decisions") the row is the ceiling of the policy's wake logic, latching and skill executor, i.e.
+# what perfect heads would score, and needs no trained weights; with one module's outputs forced
+# and the rest the checkpoint's, the gain over ARMS is what that module's errors cost.
 ORACLE_DECISIONS = "ARMS with oracle decisions"
-DIAGNOSTIC_ROWS = (ORACLE_DECISIONS,)
+# which Teacher outputs a row forces: (gate, embodied state, per-arm mode, per-arm slot + destination)
+FORCED: dict[str, tuple[bool, bool, bool, bool]] = {
+    ORACLE_DECISIONS: (True, True, True, True),
+    "ARMS with oracle gate": (True, False, False, False),
+    "ARMS with oracle embodied state": (False, True, False, False),
+    "ARMS with oracle modes": (False, False, True, False),
+    "ARMS with oracle targets": (False, False, False, True),
+}
+DIAGNOSTIC_ROWS = tuple(FORCED)
 ALL_ROWS = TABLE2_ROWS + DIAGNOSTIC_ROWS
+NO_FORCING = (False, False, False, False)
+NAIVE_FORCING = (False, False, True, True)     # Recognition→Controller: its controller's decisions
 
 # readouts kept per tick for the Probe protocol and the videos
 POLICY_RECORD = ("gate_on", "primitive", "collision", "recall_uid", "arm_open", "backbone_called",
@@ -119,7 +132,7 @@ def row_config(row: str, base: PolicyConfig) -> PolicyConfig:
         return base
     if row == RECOGNITION_CONTROLLER:
         return dataclasses.replace(base, memory_mode="none", embodied_state=False)
-    if row == ORACLE_DECISIONS:
+    if row in FORCED:
         return dataclasses.replace(base, backbone_stride=0)
     fn = BASELINES.get(row) or ABLATIONS.get(row)
     if fn is None:
@@ -179,24 +192,27 @@ def memory_claims(mem) -> tuple[MemoryClaim, ...]:
 
 def policy_agent(name: str, policy, params, split: str = "heldout", instructions_path: Optional[str] = None,
                  controller: Optional["OracleDecisions"] = None, switches=None,
-                 naive_controller: bool = False) -> Agent:
+                 force: tuple[bool, bool, bool, bool] = NO_FORCING) -> Agent:
     """An `Agent` running `policy` (arms_jax.policy.Policy) with `params`; the env needs camera=True.
 
-    switches: the row's arms_jax.policy.Switches (default: those of `policy.policy_cfg`); naive_controller:
-    the decisions come from `NaiveController` (Recognition→Controller). Both travel in the agent's params
-    ({"policy": params, "switches": ..., "naive_controller": bool[]}), so agents of one policy share their
-    functions and compiled programs whatever their settings; both are per-env (`Agent.per_env`), so
-    agents of one policy also run in one batch (eval.online.evaluate_rows), env b with its row's.
-    controller: a controller with a program of its own (`OracleDecisions`), forcing every env."""
+    switches: the row's arms_jax.policy.Switches (default: those of `policy.policy_cfg`). force: which of
+    the controller's outputs replace the policy's (gate, embodied state, mode, slot + destination; see
+    FORCED); the program's controller is `controller` (`OracleDecisions`), else `NaiveController`
+    (Recognition→Controller: NAIVE_FORCING). Both travel in the agent's params ({"policy": params,
+    "switches": ..., "force": bool[4]}), so agents of one policy and controller share their functions and
+    compiled programs whatever their settings; both are per-env (`Agent.per_env`), so such agents also
+    run in one batch (eval.online.evaluate_rows), env b with its row's."""
     from arms_jax.policy import Switches
     init, tick, host_extra, claims = _policy_program(policy, split, instructions_path, controller)
     sw = Switches.of(policy.policy_cfg) if switches is None else switches
+    if len(force) != 4:
+        raise ConfigError(f"policy_agent force: expected 4 flags (gate, state, mode, target), got {force!r}")
     return Agent(name, init, tick, params={"policy": params, "switches": sw,
-                                           "naive_controller": jnp.asarray(bool(naive_controller))},
+                                           "force": jnp.asarray(force, bool)},
                  record=POLICY_RECORD, claims=claims, host_extra=host_extra, per_env=PER_ENV)
 
 
-PER_ENV = ("switches", "naive_controller")     # a policy agent's per-env params
+PER_ENV = ("switches", "force")     # a policy agent's per-env params
 
 
 @functools.lru_cache(maxsize=8)
@@ -225,10 +241,12 @@ def _policy_program(policy, split: str, instructions_path: Optional[str], contro
         ctl = the_controller(env)
         ctrl, forced = jax.vmap(lambda c, o, p, s: ctl.decide(env, c, o, p, s))(
             carry.controller, obs, programs, unstaged)
-        if controller is None:
-            # the naive controller forces decisions only (never the gate or the state head), so an env
-            # without the flag forces nothing: the same as no teacher, select for select
-            forced = forced._replace(use_decision=forced.use_decision & params["naive_controller"])
+        # each env forces what its row's flags say; an env forcing nothing is the same as no teacher,
+        # select for select
+        f4 = params["force"]
+        forced = forced._replace(use_gate=forced.use_gate & f4[..., 0], use_state=forced.use_state & f4[..., 1],
+                                 use_decision=forced.use_decision & f4[..., 2],
+                                 use_target=forced.use_target & f4[..., 3])
         obs = obs._replace(teacher=forced)
         action, ps, info = policy.batch_step(params["policy"], carry.ps, obs)
         ctrl = jax.vmap(ctl.observe)(ctrl, info)
@@ -330,5 +348,5 @@ def make_agent(row: str, policy_cls, base_cfg: PolicyConfig, model_cfg, params, 
     cfg = row_config(row, base_cfg)
     policy = policy_cls(canonical_config(cfg), model_cfg, scene.num_slots, scene)
     return policy_agent(row, policy, params, split, instructions_path,
-                        controller=OracleDecisions() if row == ORACLE_DECISIONS else None,
-                        switches=Switches.of(cfg), naive_controller=row == RECOGNITION_CONTROLLER)
+                        controller=OracleDecisions() if row in FORCED else None, switches=Switches.of(cfg),
+                        force=FORCED.get(row, NAIVE_FORCING if row == RECOGNITION_CONTROLLER else NO_FORCING))

@@ -9,7 +9,7 @@ runner vmaps over envs and scans over ticks,
 `tick` is batch-level (leading axis B on everything but `params`), so a policy
 can skip work for the whole batch with one `lax.cond` (arms_jax.policy's
 `batch_step`); `params` is a jit argument shared by all envs, except the keys
-of a dict `params` that `Agent.per_env` names (eval.baselines' "switches", "naive_controller"):
+of a dict `params` that `Agent.per_env` names (eval.baselines' "switches", "force"):
 `init` sees one env's value of those, `tick` the batch's [B, ...]. `tick` stages the person's appearances, decides, steps the env and returns
 this tick's world `Facts` (read off the physics after the step, never the
 policy's claims) plus an `info` dict of readouts (`Agent.record` names which

@@ -164,9 +164,9 @@ def test_oracle_decisions_through_the_policy_follow_the_oracle():
 
 def test_rows_that_differ_in_switches_share_one_agent_program():
     """make_agent builds switchable rows from the canonical config: one set of init/tick functions, so
-    eval.online's compiled rollout (cached per tick function) is shared; the switches and the naive
-    controller's flag ride in params (Recognition→Controller's alone set). A MemoryVLA of another
-    capacity and the oracle-decisions row keep their own."""
+    eval.online's compiled rollout (cached per tick function) is shared; the switches and the forcing
+    flags ride in params (Recognition→Controller's alone force its naive decisions). A MemoryVLA of
+    another capacity and the diagnostic rows keep their own (one for all of those)."""
     import jax
 
     from arms_jax.config import preset
@@ -188,7 +188,15 @@ def test_rows_that_differ_in_switches_share_one_agent_program():
         want = Switches.of(B.row_config(r, rc.policy))
         assert jax.tree.map(lambda x, y: bool(x == y), a.params["switches"], want) == \
             jax.tree.map(lambda _: True, want), r
-        assert bool(a.params["naive_controller"]) == (r == B.RECOGNITION_CONTROLLER), r
+        want_force = B.NAIVE_FORCING if r == B.RECOGNITION_CONTROLLER else B.NO_FORCING
+        assert tuple(np.asarray(a.params["force"]).tolist()) == want_force, r
     assert rc.policy.memory_capacity != B.MEMORYVLA_CAPACITY
     for own in (B.ORACLE_DECISIONS, "MemoryVLA"):
         assert B.make_agent(own, Policy, rc.policy, rc.model, params, scene).tick is not first.tick
+    # the diagnostic rows: one program (the shadow oracle's), each forcing its own outputs only
+    diag = {r: B.make_agent(r, Policy, rc.policy, rc.model, params, scene) for r in B.DIAGNOSTIC_ROWS}
+    d0 = diag[B.ORACLE_DECISIONS]
+    for r, a in diag.items():
+        assert a.tick is d0.tick and online.same_program(a, d0), r
+        assert tuple(np.asarray(a.params["force"]).tolist()) == B.FORCED[r], r
+    assert sorted(map(sum, B.FORCED.values())) == [1, 1, 1, 1, 4]    # each module alone, and all

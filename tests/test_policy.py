@@ -65,7 +65,8 @@ def sequence(spoken=None, new=None, done_valid=None, done_uid=None, trigger=None
         use_decision=jnp.full((T,), mode is not None),
         mode=jnp.zeros((T, 2), jnp.int32) if mode is None else jnp.asarray(mode, jnp.int32),
         slot=jnp.full((T, 2), -1, jnp.int32) if slot is None else jnp.asarray(slot, jnp.int32),
-        dest=jnp.zeros((T, 2), jnp.int32) if dest is None else jnp.asarray(dest, jnp.int32))
+        dest=jnp.zeros((T, 2), jnp.int32) if dest is None else jnp.asarray(dest, jnp.int32),
+        use_target=jnp.full((T,), mode is not None))
     dv = np.zeros((T, 2), bool) if done_valid is None else np.asarray(done_valid)
     du = np.full((T, 2), -1) if done_uid is None else np.asarray(done_uid)
     su = np.tile(np.arange(S), (T, 1)) if slot_uid is None else np.asarray(slot_uid)
@@ -289,6 +290,36 @@ def test_probe_reads_every_module_without_acting(policy, params):
     _, (_, info) = scan_run(policy, params, ps, seq)                 # same state and key: the same decision
     np.testing.assert_allclose(np.asarray(out["mode_logits"]), np.asarray(info["mode_logits"][0]), rtol=1e-5,
                                atol=1e-6)
+
+
+def test_teacher_forces_modes_and_targets_apart(policy, params):
+    """use_decision forces the per-arm mode only, use_target the slot and destination only: each
+    forced part is what the arms latch, the other part is the model's own choice."""
+    spoken, new = spoken_from({FG: 0, GUARD: 0})
+    obs = _one_obs(sequence(spoken, new), 0)
+    ps = policy.init_state(jax.random.PRNGKey(5), np.zeros(14))
+    probe = jax.jit(policy.probe)
+    free = probe(params, ps, obs)                                   # nothing forced: the model's choices
+    own_slot, own_dest = np.asarray(free["decided_slot"]), np.asarray(free["decided_dest"])
+    slot = np.where(own_slot == 2, 3, 2).astype(np.int32)           # differ from the model's, arm by arm
+    dest = np.where(own_dest == 1, 0, 1).astype(np.int32)
+    begin = np.full((2,), BEGIN, np.int32)
+
+    def forced(**kw):
+        return probe(params, ps, obs._replace(teacher=O.teacher(**kw)))
+    out = forced(mode=begin)                                        # modes only
+    np.testing.assert_array_equal(np.asarray(out["arm_mode"]), begin)
+    np.testing.assert_array_equal(np.asarray(out["arm_slot"]), own_slot)
+    np.testing.assert_array_equal(np.asarray(out["arm_dest"]), own_dest)
+    out = forced(mode=begin, slot=slot, dest=dest)                  # both
+    np.testing.assert_array_equal(np.asarray(out["arm_slot"]), slot)
+    np.testing.assert_array_equal(np.asarray(out["arm_dest"]), dest)
+    out = forced(slot=slot, dest=dest)                              # targets only
+    own_mode = np.asarray(free["decided_mode"])
+    np.testing.assert_array_equal(np.asarray(out["arm_mode"]), own_mode)
+    began = own_mode == BEGIN
+    np.testing.assert_array_equal(np.asarray(out["arm_slot"])[began], slot[began])
+    np.testing.assert_array_equal(np.asarray(out["arm_slot"])[~began], -1)
 
 
 # ----------------------------------------------------------------------------- batching

@@ -177,7 +177,8 @@ def policy_inputs(tables: Tables, s: dict, key: jax.Array, switches: Optional[Sw
     teach = observation.Teacher(
         use_gate=jnp.asarray(True), trigger=lab["trigger"].astype(bool), use_state=jnp.asarray(True),
         primitive=lab["primitive"].astype(jnp.int32), collision=lab["collision"].astype(bool),
-        use_decision=jnp.asarray(False), mode=jnp.zeros((2,), jnp.int32), slot=none2, dest=none2)
+        use_decision=jnp.asarray(False), mode=jnp.zeros((2,), jnp.int32), slot=none2, dest=none2,
+        use_target=jnp.asarray(False))
     obs = observation.PolicyObs(
         rgb=s["rgb"][-1], seg=s["seg"][-1].astype(jnp.int32), proprio=s["proprio"].astype(jnp.float32),
         t=s["tick"].astype(jnp.int32), slot_uid=lab["slot_obj"].astype(jnp.int32), instr_ids=ids,
