@@ -120,10 +120,11 @@ def _setup(cfg, ckpt, episodes, rows, instructions, batch, ticks, families, skil
                               f"({', '.join(rows)})")
         _run_config(run)                                # a clear error now for a run without config.json
     learned = [r for r in rows if r != baselines.ORACLE]
-    trained = [r for r in learned if r not in baselines.DIAGNOSTIC_ROWS and r not in row_ckpts]
+    # every module forced: no weights are read; a row forcing one module reads the rest from a checkpoint
+    trained = [r for r in learned if r != baselines.ORACLE_DECISIONS and r not in row_ckpts]
     if trained and ckpt is None:
         raise ConfigError(f"--ckpt: rows {', '.join(trained)} need a trained run; only the Oracle and "
-                          f"{', '.join(baselines.DIAGNOSTIC_ROWS)} run without one")
+                          f"{baselines.ORACLE_DECISIONS} run without one")
     sim = dataclasses.replace(cfg.sim, num_slots=max(cfg.sim.num_slots, 8), camera=bool(learned) or cfg.sim.camera)
     env = DualArmEnv(sim)
     # the oracle reads the world, not the camera: its row skips rendering (same scene, same physics)

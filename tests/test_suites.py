@@ -181,6 +181,15 @@ def test_probe_rows_are_checked_before_anything_runs():
     assert suites.default_probe_rows(("SwitchVLA", "ARMS", "Oracle / Human")) == ("ARMS",)
 
 
+def test_a_row_forcing_one_module_needs_a_checkpoint(tmp_path):
+    """Only the row with every module forced runs on fresh weights; one forcing the gate alone reads
+    the rest of its decisions from a trained run."""
+    from eval import baselines as B
+    cfg = config_lib.preset("tiny")
+    with pytest.raises(ConfigError, match="--ckpt: rows ARMS with oracle gate need a trained run"):
+        suites._setup(cfg, None, 1, (B.ORACLE_DECISIONS, "ARMS with oracle gate"), None, 2, 30, ("B",))
+
+
 @pytest.mark.slow
 def test_table2_sets_the_probe_beside_the_online_rows(tmp_path, monkeypatch):
     """The probe of a learned row (fresh tiny weights: the oracle acts, the policy perceives) is scored,
