@@ -84,13 +84,16 @@ class PolicyObs(NamedTuple):
 
 def teacher(num_instr: int = streams.MAX_INSTR, trigger=None, primitive=None, collision=None,
             mode=None, slot=None, dest=None) -> Teacher:
-    """A `Teacher` forcing exactly the outputs given (None = that module runs freely); a target is forced
-    whole, slot with its destination."""
+    """A `Teacher` forcing exactly the outputs given (None = that module runs freely); an embodied state is
+    forced whole (primitive with collision), and so is a target (slot with its destination)."""
     if (slot is None) != (dest is None):
         raise ConfigError("teacher: slot and dest force one target together: give both or neither")
+    if (primitive is None) != (collision is None):
+        raise ConfigError("teacher: primitive and collision force one embodied state together: give both or "
+                          "neither")
     z = lambda v, shape, dt: jnp.zeros(shape, dt) if v is None else jnp.asarray(v, dt)  # noqa: E731
     return Teacher(use_gate=jnp.asarray(trigger is not None), trigger=z(trigger, (num_instr,), bool),
-                   use_state=jnp.asarray(primitive is not None or collision is not None),
+                   use_state=jnp.asarray(primitive is not None),
                    primitive=z(primitive, (2,), jnp.int32), collision=z(collision, (), bool),
                    use_decision=jnp.asarray(mode is not None), mode=z(mode, (2,), jnp.int32),
                    slot=jnp.full((2,), -1, jnp.int32) if slot is None else jnp.asarray(slot, jnp.int32),

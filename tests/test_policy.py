@@ -322,6 +322,17 @@ def test_teacher_forces_modes_and_targets_apart(policy, params):
     np.testing.assert_array_equal(np.asarray(out["arm_slot"])[~began], -1)
 
 
+def test_teacher_forces_a_part_whole():
+    """Half a target (slot without dest) or half an embodied state (collision without primitive) is a
+    clear error naming both fields, not a silent default for the missing half."""
+    with pytest.raises(ConfigError, match="slot and dest"):
+        O.teacher(slot=np.zeros(2, np.int32))
+    with pytest.raises(ConfigError, match="primitive and collision"):
+        O.teacher(collision=True)
+    t = O.teacher(primitive=np.ones(2, np.int32), collision=True)
+    assert bool(t.use_state) and not bool(t.use_target) and not bool(t.use_gate)
+
+
 # ----------------------------------------------------------------------------- batching
 
 def test_vmap_over_8_equals_8_single_runs(policy, params):
