@@ -36,9 +36,10 @@ class SimConfig:
     # and, per collision function, the max_geom_pairs pairs nearest by bounding sphere.
     # 0 = no limit (every candidate pair, every contact slot: 625 slots at 8 slots).
     # MuJoCo C (the CPU path, mujoco.rollout) ignores both. Chosen from measured oracle
-    # rollouts: docs/BENCHMARKS.md "World: contact budget".
-    max_contact_points: int = ranged(64, lo=0)
-    max_geom_pairs: int = ranged(16, lo=0)
+    # rollouts (at most 27 touching contacts, a touching pair's rank at most 7) and the Oracle's
+    # success under 32/8 and 64/16 on the same episodes: docs/BENCHMARKS.md "World: contact budget".
+    max_contact_points: int = ranged(32, lo=0)
+    max_geom_pairs: int = ranged(8, lo=0)
     # The MJX model's mass-matrix / constraint-Jacobian layout (MuJoCo C keeps the MJCF's). MJX's
     # "auto" is sparse from nv >= 60, which the 8-slot world (nv 64) crosses; dense measured no
     # faster on an H100 (docs/BENCHMARKS.md "World: MJX Jacobian and the expert's share").

@@ -72,7 +72,7 @@ def test_budget_keeps_the_physics():
     q_b, n_b, s_b = _dropped(budget)
     q_f, n_f, _ = _dropped(free)
     assert free.mjx_model.nnumeric == 0 and budget.mjx_model.nnumeric == 2
-    # the drop is a real contact scene: the objects land and rest, well inside the budget of 64
+    # the drop is a real contact scene: the objects land and rest, inside the budget (32)
     assert n_f.max() >= 8 and n_f.max() < budget.cfg.max_contact_points, n_f
     np.testing.assert_array_equal(n_b, n_f)
     np.testing.assert_allclose(q_b, q_f, atol=1e-5)
