@@ -40,20 +40,23 @@ bookkeeping from what the policy's rollout actually did (`sync`):
   row of a non-recall instruction, kept invalid so no label reads it): the arm
   stays busy, since neither the oracle nor the skill executor can abort a
   skill; the correction is labelled at the tick the policy chose it, when the
-  arm was free. If no scratch row is free the arm's mode/slot/dest labels are
-  masked (-1) and counted (`unlabelled_arm_ticks`).
+  arm was free. While an arm works off-task its mode/slot/dest labels are
+  masked (-1; counted, `off_task_arm_ticks`): they would name the policy's wrong
+  object or receptacle. `unlabelled_arm_ticks` counts those of them that found
+  no free scratch row.
 
 Then `oracle.tick` runs on the visited state with that bookkeeping, and its
 record is the label: the action (the expert's next target from this state), the
-trigger per instruction slot, primitive, collision along the intended motion,
+trigger per instruction slot, collision along the intended motion,
 recall target, per-arm mode (begin where the oracle would dispatch a free arm,
 withhold where it would hold one), slot and destination. The oracle's own next
 state is dropped (the world goes on with the policy's action; nothing reads
 the oracle's hypothetical physics step, so XLA is free to remove it, and it runs
 on a camera-less copy of the env so it renders nothing) and its bookkeeping is
 carried into the next tick's `sync`. The world facts (slot_obj, containment, held_by, arm_speed,
-min_dist) and the completion events of a relabelled stream are the executed
-ones; frames and proprio are what the policy saw. When the policy does what
+min_dist), the primitive (the state sentence's input: what each arm executed, not a
+begin the oracle imagined) and the completion events of a relabelled stream are the
+executed ones; frames and proprio are what the policy saw. When the policy does what
 the oracle does, the relabelled stream equals the oracle's own stream.
 
 Resume: the round number and the buffer's fill are in every checkpoint (tree
@@ -195,6 +198,8 @@ class Relabelled(NamedTuple):
     called: jax.Array           # bool   the policy's backbone ran
     policy_mode: jax.Array      # i32[2] the mode it decided
     gate_on: jax.Array          # bool[N]
+    off_task: jax.Array         # bool[2] the arm works on what no open task asks (a scratch row, or unlabelled)
+    policy_primitive: jax.Array  # i32[2] the primitive the policy's arm executed
 
 
 def make_rollout(env: DualArmEnv, policy, ocfg: oracle.OracleConfig = oracle.OracleConfig()):
@@ -225,13 +230,14 @@ def make_rollout(env: DualArmEnv, policy, ocfg: oracle.OracleConfig = oracle.Ora
         obs = observation.observe(env, staged, prog, ids, mask, done, with_world=True)
         obj_xy = facts.object_positions(scene, staged.pipeline_state)[:, :2]
         os_, unl = sync(sh, ps, done, staged.info["t"], prog, obs.slot_uid, obj_xy, pinch)
+        off = ps.arm_open & ((os_.arm_task < 0) | ~os_.task_valid[jnp.maximum(os_.arm_task, 0)])
         _, os_post, rec = oracle.tick(o_env, ocfg, state, os_, prog)
         # carry the bookkeeping, not the oracle's own history or reads of its hypothetical next state
         # (so nothing depends on that step): the next sync rebuilds them from what really happened
         os_post = os_post._replace(hist_uid=os_.hist_uid, hist_arm=os_.hist_arm, hist_class=os_.hist_class,
                                    hist_dest=os_.hist_dest, hist_tick=os_.hist_tick, hist_n=os_.hist_n,
                                    prev_pinch=os_.prev_pinch)
-        return staged, tracker, obs, done, os_post, rec, unl
+        return staged, tracker, obs, done, os_post, rec, unl, off
 
     def one_post(state, action, primitive, pinch):
         state = env.step(state, action)
@@ -240,20 +246,23 @@ def make_rollout(env: DualArmEnv, policy, ocfg: oracle.OracleConfig = oracle.Ora
 
     def tick(carry, _, params, programs, ids, mask):
         state, tracker, ps, pinch, sh = carry
-        staged, tracker, obs, done, os_post, rec, unl = jax.vmap(one_pre)(state, tracker, sh, ps, programs, ids,
-                                                                         mask, pinch)
+        staged, tracker, obs, done, os_post, rec, unl, off = jax.vmap(one_pre)(state, tracker, sh, ps, programs,
+                                                                              ids, mask, pinch)
         t = staged.info["t"]
         action, ps_new, info = policy.batch_step(params, ps, obs)
         state, f, pinch = jax.vmap(one_post)(staged, action, info["executed_primitive"], pinch)
         arm_start = jnp.where(ps_new.cmd_id != ps.cmd_id, t[:, None], sh.arm_start)
-        mask2 = lambda x: jnp.where(unl, -1, x)  # noqa: E731
+        # an arm on work no open task asks for: no decision label (its slot / dest would teach the error);
+        # the primitive is what the arm executed (the oracle's may be a begin the world never saw)
+        mask2 = lambda x: jnp.where(off, -1, x)  # noqa: E731
         label = rec._replace(
-            arm_mode=mask2(rec.arm_mode), arm_dest=mask2(rec.arm_dest), slot_obj=f.slot_obj,
+            arm_mode=mask2(rec.arm_mode), arm_slot=mask2(rec.arm_slot), arm_dest=mask2(rec.arm_dest),
+            primitive=info["executed_primitive"].astype(rec.primitive.dtype), slot_obj=f.slot_obj,
             containment=f.containment, held_by=f.held_by, arm_speed=f.arm_speed, min_dist=f.min_dist,
             event_valid=done["valid"], event_uid=done["uid"], event_class=done["class"], event_dest=done["dest"],
             depth=None)
         out = Relabelled(rec=label, unlabelled=unl, called=info["backbone_called"], policy_mode=info["arm_mode"],
-                         gate_on=info["gate_on"])
+                         gate_on=info["gate_on"], off_task=off, policy_primitive=info["executed_primitive"])
         return (state, tracker, ps_new, pinch, Shadow(os_post, arm_start)), out
 
     @functools.partial(jax.jit, static_argnums=(5,), donate_argnums=(1,))
@@ -454,7 +463,7 @@ class DaggerSource:
                 "mode_agreement": float((o.policy_mode == o.rec.arm_mode)[called].mean()) if called.any() else None,
                 "gate_agreement": float((o.gate_on == o.rec.trigger)[np.broadcast_to(spoken_guard, o.gate_on.shape)]
                                         .mean()) if spoken_guard.any() else None,
-                "unlabelled_arm_ticks": int(o.unlabelled.sum())}
+                "unlabelled_arm_ticks": int(o.unlabelled.sum()), "off_task_arm_ticks": int(o.off_task.sum())}
         return pool, diag
 
     def advance(self, step: int, state, log) -> None:
