@@ -392,7 +392,9 @@ class Policy:
 
     # ---- 3. act --------------------------------------------------------------------------------------
     def act(self, ps: PolicyState, obs: PolicyObs, p: dict) -> tuple[jax.Array, PolicyState, dict]:
-        """Advance each arm's queue one tick. Returns (action f32[14], state, {"primitive", "paused", "plan"})."""
+        """Advance each arm's queue one tick. Returns (action f32[14], state, {"primitive", "paused", "plan",
+        "intended_plan"}): plan f32[H,14] is the motion executed (a paused arm holds its pose), intended_plan
+        the motion before any pause, the one a collision label is about (as the oracle's)."""
         pc, mc = self.policy_cfg, self.model_cfg
         paused = ps.arm_open & (ps.arm_hold | ps.forced_hold)
         last = _arm_cols(ps.last_action)
@@ -404,6 +406,7 @@ class Policy:
             idx = ps.queue_idx + running.astype(jnp.int32)
             ran_out = running & (idx >= h)
             plan = jnp.broadcast_to(act7.reshape(14), (h, 14))
+            intended = plan
             ps = dataclasses.replace(ps, queue_idx=idx, ran_out=ran_out)
             primitive = p["primitive"]
         else:
@@ -423,8 +426,8 @@ class Policy:
             new_ex = dataclasses.replace(new_ex, arms=jax.tree.map(keep, ps.expert.arms, new_ex.arms))
             act7 = jnp.where(paused[:, None], last, _arm_cols(action))
             finished = ps.arm_open & ~new_ex.arms.busy & ~paused
-            hold_plan = jnp.where(jnp.repeat(paused, 7), ps.last_action, einfo["plan"])
-            plan = hold_plan
+            intended = einfo["plan"]
+            plan = jnp.where(jnp.repeat(paused, 7), ps.last_action, intended)
             primitive = jnp.where(paused, 0, einfo["primitive"])
             ps = dataclasses.replace(ps, expert=new_ex, arm_open=ps.arm_open & ~finished, ran_out=finished)
         # a hard interrupt lasts until the interrupting arm's task closes
@@ -432,7 +435,7 @@ class Policy:
         action = act7.reshape(14)
         ps = dataclasses.replace(ps, forced_hold=forced, last_action=action, ticks=ps.ticks + 1,
                                  idle_ticks=ps.idle_ticks + (~ps.arm_open).astype(jnp.int32))
-        return action, ps, {"primitive": primitive, "paused": paused, "plan": plan}
+        return action, ps, {"primitive": primitive, "paused": paused, "plan": plan, "intended_plan": intended}
 
     # ---- the tick -------------------------------------------------------------------------------------
     def _info(self, ps: PolicyState, p: dict, called: jax.Array, executed: dict) -> dict:
@@ -450,6 +453,7 @@ class Policy:
             "arm_uid": jnp.where(ps.arm_open, ps.arm_uid, -1), "arm_dest": jnp.where(ps.arm_open, ps.arm_dest, -1),
             "arm_open": ps.arm_open, "queue_idx": ps.queue_idx, "paused": executed["paused"], "executed_primitive": executed["primitive"],
             "backbone_called": called, "backbone_calls": ps.backbone_calls, "plan": executed["plan"],
+            "intended_plan": executed["intended_plan"],
             **{f"wake_{k}": v for k, v in p["wake_reasons"].items()}}
 
     def step(self, params: dict, ps: PolicyState, obs: PolicyObs) -> tuple[jax.Array, PolicyState, dict]:
@@ -500,7 +504,8 @@ class Policy:
         ps2 = self.decide(params, ps1, obs, p)
         return {**self._info(ps2, p, jnp.ones((), bool), {"paused": ps2.arm_open & (ps2.arm_hold | ps2.forced_hold),
                                                           "primitive": p["primitive"],
-                                                          "plan": jnp.zeros((0, 14))}),
+                                                          "plan": jnp.zeros((0, 14)),
+                                                          "intended_plan": jnp.zeros((0, 14))}),
                 "decided_mode": jnp.argmax(ps2.decision["mode"], -1),
                 "decided_slot": decision.slot_of_choice(jnp.argmax(ps2.decision["slot"], -1), self.num_slots),
                 "decided_dest": jnp.argmax(ps2.decision["dest"], -1)}

@@ -92,11 +92,13 @@ def _tick_fn(env, policy: Policy, program, instr_ids, instr_mask, batched: bool)
         if batched:
             state, tracker, obs, done = jax.vmap(pre)(state, tracker, program, instr_ids, instr_mask)
             action, ps, info = policy.batch_step(params, ps, obs)
+            info.pop("intended_plan")                 # the collision fact is the executed plan's
             state, rec, pinch = jax.vmap(post)(state, action, info.pop("plan"), info["paused"],
                                                info["executed_primitive"], done, pinch)
         else:
             state, tracker, obs, done = pre(state, tracker, program, instr_ids, instr_mask)
             action, ps, info = policy.step(params, ps, obs)
+            info.pop("intended_plan")
             state, rec, pinch = post(state, action, info.pop("plan"), info["paused"],
                                      info["executed_primitive"], done, pinch)
         return (state, tracker, ps, pinch, params), PolicyRecord(**rec, info=info)

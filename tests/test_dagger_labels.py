@@ -159,6 +159,14 @@ def test_relabelled_labels_of_an_imperfect_policy():
                 t = u + 1
     assert runs >= 2
     np.testing.assert_array_equal(r.primitive, o.policy_primitive)
+    # 3b. the collision label is about the motion the arms are on: with both arms idle in the world their
+    #     plan is where they stand, so it says "collision" only if they already stand closer than the margin
+    margin = env.scene.cfg.contact_margin
+    idle = (r.primitive == 0).all(-1) & ~r.paused.any(-1)
+    still = idle[:, 1:] & idle[:, :-1]                           # idle on this tick and the one before
+    far = r.min_dist[:, :-1] > margin + 0.05                    # distance after the previous tick's step
+    assert (still & far).sum() >= 50
+    assert not r.collision[:, 1:][still & far].any(), "a collision label on arms that stand idle and apart"
     # 4. the stream's memory events are exactly its recorded completions (the window's hist_* source)
     pool = dagger.live.pool_from_records(out.rec, progs, np.zeros((2, streams.MAX_INSTR, 4), np.int32),
                                          np.zeros((2, streams.MAX_INSTR, 4), bool), np.asarray(ids))

@@ -47,15 +47,15 @@ bookkeeping from what the policy's rollout actually did (`sync`):
 
 Then `oracle.tick` runs on the visited state with that bookkeeping, and its
 record is the label: the action (the expert's next target from this state), the
-trigger per instruction slot, collision along the intended motion,
-recall target, per-arm mode (begin where the oracle would dispatch a free arm,
+trigger per instruction slot, recall target, per-arm mode (begin where the oracle would dispatch a free arm,
 withhold where it would hold one), slot and destination. The oracle's own next
 state is dropped (the world goes on with the policy's action; nothing reads
 the oracle's hypothetical physics step, so XLA is free to remove it, and it runs
 on a camera-less copy of the env so it renders nothing) and its bookkeeping is
 carried into the next tick's `sync`. The world facts (slot_obj, containment, held_by, arm_speed,
 min_dist), the primitive (the state sentence's input: what each arm executed, not a
-begin the oracle imagined) and the completion events of a relabelled stream are the
+begin the oracle imagined), the collision flag (along the policy's intended plan at the
+visited state, before any pause, as the oracle's is along its own) and the completion events of a relabelled stream are the
 executed ones; frames and proprio are what the policy saw. When the policy does what
 the oracle does, the relabelled stream equals the oracle's own stream.
 
@@ -83,7 +83,7 @@ from arms_jax import observation, tensorfile
 from arms_jax.plumbing.errors import CheckpointError, ConfigError, DataError
 from arms_jax.plumbing.progress import bar
 from eval.online import UNKNOWN_PINCH, world_facts
-from sim_mjx import facts, oracle, streams
+from sim_mjx import contacts, facts, oracle, streams
 from sim_mjx.env import DualArmEnv
 from train import build, live, optim
 
@@ -239,10 +239,14 @@ def make_rollout(env: DualArmEnv, policy, ocfg: oracle.OracleConfig = oracle.Ora
                                    prev_pinch=os_.prev_pinch)
         return staged, tracker, obs, done, os_post, rec, unl, off
 
-    def one_post(state, action, primitive, pinch):
+    def one_post(state, action, primitive, intended_plan, pinch):
+        # the collision label is about the motion the arms are on: the policy's intended plan (before any
+        # pause, as the oracle's label), queried at the visited state
+        collide = contacts.plan_distance(scene, env.model_for(state.info), state.pipeline_state, intended_plan,
+                                         scene.cfg)[1]
         state = env.step(state, action)
         f, pinch = world_facts(env, state, pinch, primitive)
-        return state, f, pinch
+        return state, f, pinch, collide
 
     def tick(carry, _, params, programs, ids, mask):
         state, tracker, ps, pinch, sh = carry
@@ -250,14 +254,16 @@ def make_rollout(env: DualArmEnv, policy, ocfg: oracle.OracleConfig = oracle.Ora
                                                                               ids, mask, pinch)
         t = staged.info["t"]
         action, ps_new, info = policy.batch_step(params, ps, obs)
-        state, f, pinch = jax.vmap(one_post)(staged, action, info["executed_primitive"], pinch)
+        state, f, pinch, collide = jax.vmap(one_post)(staged, action, info["executed_primitive"],
+                                                      info["intended_plan"], pinch)
         arm_start = jnp.where(ps_new.cmd_id != ps.cmd_id, t[:, None], sh.arm_start)
         # an arm on work no open task asks for: no decision label (its slot / dest would teach the error);
-        # the primitive is what the arm executed (the oracle's may be a begin the world never saw)
+        # the primitive and collision are those of what the arms do (the oracle's may be of a begin the
+        # world never saw)
         mask2 = lambda x: jnp.where(off, -1, x)  # noqa: E731
         label = rec._replace(
             arm_mode=mask2(rec.arm_mode), arm_slot=mask2(rec.arm_slot), arm_dest=mask2(rec.arm_dest),
-            primitive=info["executed_primitive"].astype(rec.primitive.dtype), slot_obj=f.slot_obj,
+            primitive=info["executed_primitive"].astype(rec.primitive.dtype), collision=collide, slot_obj=f.slot_obj,
             containment=f.containment, held_by=f.held_by, arm_speed=f.arm_speed, min_dist=f.min_dist,
             event_valid=done["valid"], event_uid=done["uid"], event_class=done["class"], event_dest=done["dest"],
             depth=None)
