@@ -327,6 +327,33 @@ def gate_paired_accuracy(before: np.ndarray, after: np.ndarray) -> Optional[floa
     return 100.0 * float(np.mean(~b & a)) if b.size else None
 
 
+GATE_TIMING = ("on_time", "late", "early", "never", "flicker")
+
+
+def gate_timing(before: np.ndarray, onset: np.ndarray, after: np.ndarray, delay: int) -> dict:
+    """Why gate pairs fail, per scorable trigger [N]: the gate just before it (before), the ticks from the
+    trigger to the gate's first "on" while its label holds (onset; -1 if it never comes on) and the gate
+    `delay` ticks after the trigger (after). Each trigger falls in exactly one class (percent of N):
+    early (on before), never, on_time (the paired-accuracy pass), late (first on after `delay`),
+    flicker (on in time but off at `delay`); plus onset_median / onset_p90 (ticks) over the triggers
+    whose gate comes on, and `delay`. Empty input gives None everywhere but `delay`."""
+    b, a, o = np.asarray(before, bool), np.asarray(after, bool), np.asarray(onset, np.int64)
+    _same_shape(a, b, "gate_after")
+    _same_shape(o, b, "gate_onset")
+    keys = GATE_TIMING + ("onset_median", "onset_p90")
+    if not b.size:
+        return {**dict.fromkeys(keys), "delay": delay}
+    cls = {"early": b, "never": ~b & (o < 0), "on_time": ~b & (o >= 0) & a}
+    cls["late"] = ~b & (o > delay)
+    cls["flicker"] = ~b & (o >= 0) & (o <= delay) & ~a
+    out = {k: 100.0 * float(np.mean(cls[k])) for k in GATE_TIMING}
+    came = o[~b & (o >= 0)]
+    out["onset_median"] = float(np.median(came)) if came.size else None
+    out["onset_p90"] = float(np.percentile(came, 90)) if came.size else None
+    out["delay"] = delay
+    return out
+
+
 def recall_target_accuracy(pred_obj_id: np.ndarray, true_obj_id: np.ndarray) -> Optional[float]:
     """[N] identified vs correct past object ids: % correct."""
     p, t = np.asarray(pred_obj_id), np.asarray(true_obj_id)

@@ -63,42 +63,54 @@ def probe_agent(policy, params, cfg: oracle.OracleConfig = oracle.OracleConfig()
     return Agent("probe", init, tick, params=params, record=record, host_extra=host_extra)
 
 
-def gate_pairs(program, trigger: np.ndarray, gate: np.ndarray, delay: int = GATE_DELAY
-               ) -> tuple[np.ndarray, np.ndarray]:
-    """(before, after) gate readouts bool[P] of one episode's scorable triggers.
+def gate_onsets(program, trigger: np.ndarray, gate: np.ndarray, delay: int = GATE_DELAY
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(before, onset, after) of one episode's scorable triggers [P]: the gate one tick before the
+    trigger, the ticks from the trigger (its object's staging tick t) to the gate's first "on" before
+    the label turns off again (-1: never), and the gate `delay` ticks after the trigger.
 
     program: one host StreamProgram; trigger, gate: bool[T, N] oracle labels and gate readouts.
+    A trigger is scorable when its label is off one tick before it and on `delay` ticks after.
     """
     p = {k: np.asarray(v) for k, v in program._asdict().items()}
     T = trigger.shape[0]
-    before, after = [], []
+    before, onset, after = [], [], []
     for e, n in spec_lib.guard_rows(p):
         t = int(p["ev_tick"][e])
         tb, ta = t - 1, t + delay
         if tb < 0 or ta >= T or trigger[tb, n] or not trigger[ta, n]:
             continue
+        rise = t + int(np.argmax(trigger[t:, n]))                     # the label's first "on" (t or t + 1)
+        run = trigger[rise:, n]
+        end = rise + (int(np.argmin(run)) if not run.all() else run.size)  # the label holds on [rise, end)
+        on = np.flatnonzero(gate[t:max(end, ta + 1), n])             # (ta inside: classes match the pairs)
         before.append(bool(gate[tb, n]))
+        onset.append(int(on[0]) if on.size else -1)
         after.append(bool(gate[ta, n]))
-    return np.array(before, bool), np.array(after, bool)
+    return np.array(before, bool), np.array(onset, np.int64), np.array(after, bool)
+
+
+def gate_pairs(program, trigger: np.ndarray, gate: np.ndarray, delay: int = GATE_DELAY
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """(before, after) gate readouts bool[P] of one episode's scorable triggers (`gate_onsets`)."""
+    before, _, after = gate_onsets(program, trigger, gate, delay)
+    return before, after
 
 
 def probe_scores(records: dict, programs, episodes: Sequence[int] = (), delay: int = GATE_DELAY) -> dict:
     """Probe metrics (percent) from a probe run's records [E, T, ...] and host programs [E].
 
-    Returns {"gate_paired", "gate_pairs_n", "recall_target", "recall_n", "primitive",
-    "collision_accuracy", "collision_f1", ...} (None where nothing is scorable).
+    Returns {"gate_paired", "gate_pairs_n", "gate_timing" (eval.metrics.gate_timing), "recall_target",
+    "recall_n", "primitive", "collision_accuracy", "collision_f1", ...} (None where nothing is scorable).
     """
     E = records["trigger"].shape[0]
-    bs, as_ = [], []
-    for i in range(E):
-        b, a = gate_pairs(jax.tree.map(lambda x: x[i], programs), records["trigger"][i],
-                          records["read_gate_on"][i], delay)
-        bs.append(b)
-        as_.append(a)
-    before, after = np.concatenate(bs), np.concatenate(as_)
+    got = [gate_onsets(jax.tree.map(lambda x: x[i], programs), records["trigger"][i], records["read_gate_on"][i],
+                       delay) for i in range(E)]
+    before, onset, after = (np.concatenate([g[k] for g in got]) for k in range(3))
     open_recall = records["recall_target"] >= 0
     coll = metrics.collision_scores(records["read_collision"].reshape(-1), records["collision"].reshape(-1))
     return {"gate_paired": metrics.gate_paired_accuracy(before, after), "gate_pairs_n": int(before.size),
+            "gate_timing": metrics.gate_timing(before, onset, after, delay),
             "recall_target": metrics.recall_target_accuracy(records["read_recall_uid"][open_recall],
                                                             records["recall_target"][open_recall]),
             "recall_n": int(open_recall.sum()),

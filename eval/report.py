@@ -27,7 +27,7 @@ from arms_jax.plumbing.metrics_log import JsonlWriter
 from arms_jax.plumbing.rundir import atomic_write_bytes, atomic_write_text
 from eval import paired
 from eval.diagnose import ARM_NAMES, ROLES
-from eval.metrics import METRICS
+from eval.metrics import GATE_TIMING, METRICS
 
 FAMILIES = ("A", "B", "C", "D")
 PROBE_COLUMNS = ("gate_paired", "recall_target", "primitive", "collision_f1")
@@ -83,6 +83,20 @@ def probe_table(results: Mapping[str, dict], probe: Mapping[str, dict]) -> str:
     for name, p in probe.items():
         eas = results.get(name, {}).get("overall", {}).get("EAS")
         lines.append(f"| {name} | " + " | ".join(fmt(p.get(c)) for c in PROBE_COLUMNS) + f" | {fmt(eas)} |")
+    return "\n".join(lines) + "\n"
+
+
+def gate_timing_table(probe: Mapping[str, dict]) -> str:
+    """Why the Probe's gate pairs fail (eval.metrics.gate_timing), one line per probed row that has it."""
+    rows = {n: p["gate_timing"] for n, p in probe.items() if p.get("gate_timing")}
+    if not rows:
+        return ""
+    lines = ["| Method | triggers | on time | late | on before | never | on, then off | onset median (ticks) "
+             "| onset p90 (ticks) |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, g in rows.items():
+        cells = [str(probe[name].get("gate_pairs_n", ""))] + [fmt(g.get(k)) for k in GATE_TIMING]
+        cells += [fmt(g.get("onset_median")), fmt(g.get("onset_p90"))]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -211,6 +225,12 @@ def write_report(out_dir: str | Path, results: Mapping[str, dict], probe: Option
             parts += [f"\n## {m} per family\n", family_table(results, m)]
     if probe:
         parts += ["\n## Probe vs Online\n", probe_table(results, probe)]
+        timing = gate_timing_table(probe)
+        if timing:
+            d = next(p["gate_timing"]["delay"] for p in probe.values() if p.get("gate_timing"))
+            parts += [f"\nThe gate's scorable triggers by what it did (percent; on time = the paired pass: off "
+                      f"one tick before, on {d} ticks after; onset in ticks from the trigger, i.e. its object's "
+                      f"staging):\n\n", timing]
         d = dissociation(results, probe)
         parts.append("\n" + ("\n".join(d) if d else "No row's mean Probe score and Online EAS differ by "
                              "20 points or more.") + "\n")

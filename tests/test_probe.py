@@ -5,6 +5,7 @@ import jax
 import numpy as np
 import pytest
 
+from eval import metrics as M
 from eval import online, probe
 from sim_mjx import objects, streams
 
@@ -66,3 +67,44 @@ def test_probe_scores_against_known_answers(family_a):
     assert s["collision_f1"] == pytest.approx(50.0)
     assert s["collision_accuracy"] == pytest.approx(100 * (T - 100) / T)
     assert s["recall_target"] == 75.0 and s["recall_n"] == 200
+
+
+def test_gate_onsets_classify_every_scorable_trigger(family_a):
+    """Each trigger is in exactly one timing class, the on-time share is the paired accuracy, and the
+    onset is the ticks from the trigger to the gate's first on."""
+    prog = jax.tree.map(lambda x: x[0], family_a)
+    trig, t = _labels(family_a, 0)
+    d = probe.GATE_DELAY
+
+    def one(gate):
+        b, o, a = probe.gate_onsets(prog, trig, gate)
+        return b, o, a, M.gate_timing(b, o, a, d)
+
+    cases = {}
+    g = np.zeros_like(trig)
+    g[t + 2:, 1] = True
+    cases["on_time"] = (g, 2)
+    g = np.zeros_like(trig)
+    g[t + 40:, 1] = True
+    cases["late"] = (g, 40)
+    g = np.zeros_like(trig)
+    g[t - 1:, 1] = True
+    cases["early"] = (g, 0)
+    cases["never"] = (np.zeros_like(trig), -1)
+    g = np.zeros_like(trig)
+    g[t + 1:t + 3, 1] = True                       # on at once, off again before the read
+    cases["flicker"] = (g, 1)
+    g = np.zeros_like(trig)
+    g[650:, 1] = True                              # only after the label turned off (tick 600): never
+    cases["never_after_label"] = (g, -1)
+    for name, (gate, onset) in cases.items():
+        b, o, a, s = one(gate)
+        assert o.tolist() == [onset], name
+        want = name.split("_after")[0]
+        assert s[want] == 100.0 and sum(s[k] for k in M.GATE_TIMING) == 100.0, (name, s)
+        assert s["on_time"] == M.gate_paired_accuracy(b, a), name
+    s = M.gate_timing(np.array([False, False, False, True]), np.array([2, 40, 60, 0]), np.array([True, False,
+                      False, True]), d)
+    assert (s["on_time"], s["late"], s["early"]) == (25.0, 50.0, 25.0)
+    assert s["onset_median"] == 40.0 and s["onset_p90"] == pytest.approx(56.0)
+    assert M.gate_timing([], [], [], d)["on_time"] is None

@@ -211,3 +211,13 @@ def test_eas_plot_draws_every_row_with_its_interval(tmp_path):
     png = report.eas_by_family_png(results)
     img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and img.shape[0] > 100
+
+
+def test_gate_timing_table_lists_the_classes():
+    from eval import metrics as M
+    g = M.gate_timing(np.array([False, False, True]), np.array([2, 40, 0]), np.array([True, False, True]), 5)
+    text = report.gate_timing_table({"R": {"gate_pairs_n": 3, "gate_timing": g}, "S": {"gate_paired": 50.0}})
+    lines = text.splitlines()
+    assert len(lines) == 3 and "on before" in lines[0]                    # S has no timing: no line
+    assert lines[2] == "| R | 3 | 33.3 | 33.3 | 33.3 | 0.0 | 0.0 | 21.0 | 36.2 |"
+    assert report.gate_timing_table({"S": {"gate_paired": 50.0}}) == ""
