@@ -328,6 +328,8 @@ def gate_paired_accuracy(before: np.ndarray, after: np.ndarray) -> Optional[floa
 
 
 GATE_TIMING = ("on_time", "late", "early", "never", "flicker")
+# why a fired guard is not scored as a gate pair (eval.probe.gate_unscored)
+GATE_UNSCORED = ("label_on_before", "label_off_after", "episode_edge")
 
 
 def gate_timing(before: np.ndarray, onset: np.ndarray, after: np.ndarray, delay: int) -> dict:

@@ -63,6 +63,19 @@ def probe_agent(policy, params, cfg: oracle.OracleConfig = oracle.OracleConfig()
     return Agent("probe", init, tick, params=params, record=record, host_extra=host_extra)
 
 
+def _unscorable(trigger: np.ndarray, t: int, n: int, delay: int) -> Optional[str]:
+    """Why the trigger of guard n at tick t cannot be scored as a (no, yes) pair (metrics.GATE_UNSCORED),
+    None if it can. label_on_before: the label is already on one tick before (an earlier object of the same rule is
+    still open); label_off_after: it is off `delay` ticks after (the task closed within the delay);
+    episode_edge: one of the two reads falls outside the episode."""
+    tb, ta = t - 1, t + delay
+    if tb < 0 or ta >= trigger.shape[0]:
+        return "episode_edge"
+    if trigger[tb, n]:
+        return "label_on_before"
+    return None if trigger[ta, n] else "label_off_after"
+
+
 def gate_onsets(program, trigger: np.ndarray, gate: np.ndarray, delay: int = GATE_DELAY
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(before, onset, after) of one episode's scorable triggers [P]: the gate one tick before the
@@ -73,12 +86,11 @@ def gate_onsets(program, trigger: np.ndarray, gate: np.ndarray, delay: int = GAT
     A trigger is scorable when its label is off one tick before it and on `delay` ticks after.
     """
     p = {k: np.asarray(v) for k, v in program._asdict().items()}
-    T = trigger.shape[0]
     before, onset, after = [], [], []
     for e, n in spec_lib.guard_rows(p):
         t = int(p["ev_tick"][e])
         tb, ta = t - 1, t + delay
-        if tb < 0 or ta >= T or trigger[tb, n] or not trigger[ta, n]:
+        if _unscorable(trigger, t, n, delay):
             continue
         rise = t + int(np.argmax(trigger[t:, n]))                     # the label's first "on" (t or t + 1)
         run = trigger[rise:, n]
@@ -88,6 +100,15 @@ def gate_onsets(program, trigger: np.ndarray, gate: np.ndarray, delay: int = GAT
         onset.append(int(on[0]) if on.size else -1)
         after.append(bool(gate[ta, n]))
     return np.array(before, bool), np.array(onset, np.int64), np.array(after, bool)
+
+
+def gate_unscored(program, trigger: np.ndarray, delay: int = GATE_DELAY) -> dict[str, int]:
+    """{"fired": every fired guard of one episode (bool[T, N] labels `trigger`), and per
+    metrics.GATE_UNSCORED reason the count `gate_onsets` leaves out}."""
+    p = {k: np.asarray(v) for k, v in program._asdict().items()}
+    rows = spec_lib.guard_rows(p)
+    why = [_unscorable(trigger, int(p["ev_tick"][e]), n, delay) for e, n in rows]
+    return {"fired": len(rows), **{r: why.count(r) for r in metrics.GATE_UNSCORED}}
 
 
 def gate_pairs(program, trigger: np.ndarray, gate: np.ndarray, delay: int = GATE_DELAY
@@ -100,16 +121,20 @@ def gate_pairs(program, trigger: np.ndarray, gate: np.ndarray, delay: int = GATE
 def probe_scores(records: dict, programs, episodes: Sequence[int] = (), delay: int = GATE_DELAY) -> dict:
     """Probe metrics (percent) from a probe run's records [E, T, ...] and host programs [E].
 
-    Returns {"gate_paired", "gate_pairs_n", "gate_timing" (eval.metrics.gate_timing), "recall_target",
+    Returns {"gate_paired", "gate_pairs_n" (scorable triggers), "gate_triggers_n" (fired guards),
+    "gate_unscored" ({reason: count}, `gate_unscored`), "gate_timing" (eval.metrics.gate_timing), "recall_target",
     "recall_n", "primitive", "collision_accuracy", "collision_f1", ...} (None where nothing is scorable).
     """
     E = records["trigger"].shape[0]
     got = [gate_onsets(jax.tree.map(lambda x: x[i], programs), records["trigger"][i], records["read_gate_on"][i],
                        delay) for i in range(E)]
     before, onset, after = (np.concatenate([g[k] for g in got]) for k in range(3))
+    unscored = [gate_unscored(jax.tree.map(lambda x: x[i], programs), records["trigger"][i], delay) for i in range(E)]
     open_recall = records["recall_target"] >= 0
     coll = metrics.collision_scores(records["read_collision"].reshape(-1), records["collision"].reshape(-1))
     return {"gate_paired": metrics.gate_paired_accuracy(before, after), "gate_pairs_n": int(before.size),
+            "gate_triggers_n": sum(u["fired"] for u in unscored),
+            "gate_unscored": {r: sum(u[r] for u in unscored) for r in metrics.GATE_UNSCORED},
             "gate_timing": metrics.gate_timing(before, onset, after, delay),
             "recall_target": metrics.recall_target_accuracy(records["read_recall_uid"][open_recall],
                                                             records["recall_target"][open_recall]),

@@ -27,7 +27,7 @@ from arms_jax.plumbing.metrics_log import JsonlWriter
 from arms_jax.plumbing.rundir import atomic_write_bytes, atomic_write_text
 from eval import paired
 from eval.diagnose import ARM_NAMES, ROLES
-from eval.metrics import GATE_TIMING, METRICS
+from eval.metrics import GATE_TIMING, GATE_UNSCORED, METRICS
 
 FAMILIES = ("A", "B", "C", "D")
 PROBE_COLUMNS = ("gate_paired", "recall_target", "primitive", "collision_f1")
@@ -91,11 +91,16 @@ def gate_timing_table(probe: Mapping[str, dict]) -> str:
     rows = {n: p["gate_timing"] for n, p in probe.items() if p.get("gate_timing")}
     if not rows:
         return ""
-    lines = ["| Method | triggers | on time | late | on before | never | on, then off | onset median (ticks) "
-             "| onset p90 (ticks) |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = ["| Method | scored of fired | on time | late | on before | never | on, then off | onset median (ticks) "
+             "| onset p90 (ticks) | not scored: label on before / off after / edge |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     for name, g in rows.items():
-        cells = [str(probe[name].get("gate_pairs_n", ""))] + [fmt(g.get(k)) for k in GATE_TIMING]
+        p = probe[name]
+        n, fired = p.get("gate_pairs_n", ""), p.get("gate_triggers_n")
+        cells = [f"{n} of {fired}" if fired is not None else str(n)] + [fmt(g.get(k)) for k in GATE_TIMING]
         cells += [fmt(g.get("onset_median")), fmt(g.get("onset_p90"))]
+        u = p.get("gate_unscored")
+        cells.append(" / ".join(str(u.get(r, 0)) for r in GATE_UNSCORED) if u else "–")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

@@ -511,7 +511,8 @@ def tick(env, cfg: OracleConfig, state, os: OracleState, program: streams.Stream
     # so an object staged at tick t first appears in the frame of t + 1
     open_guard = (os.task_valid[:streams.MAX_EVENTS] & (os.task_kind[:streams.MAX_EVENTS] == streams.GUARD)
                   & (os.task_status[:streams.MAX_EVENTS] <= ACTIVE) & (program.ev_tick[guard_rows] < t))
-    # which guard instruction opened each row: the best-priority matching guard, as in _open_tasks
+    # the gate target is visual: every spoken guard whose condition an open guard object meets is lit,
+    # not only the best-priority one that opened its task in _open_tasks (ordering is the decision's job)
     spoken = program.in_valid & (program.in_tick <= t) & (program.in_kind == streams.GUARD)
     trig = jnp.array([jnp.any(open_guard & jnp.array([_matches(program, n, e) for e in range(streams.MAX_EVENTS)])
                               & (program.in_tick[n] <= program.ev_tick[guard_rows]))

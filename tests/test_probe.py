@@ -63,6 +63,7 @@ def test_probe_scores_against_known_answers(family_a):
            "collision": coll, "read_collision": read_coll, "recall_target": rt, "read_recall_uid": read_rt}
     s = probe.probe_scores(rec, family_a)
     assert s["gate_paired"] == 50.0 and s["gate_pairs_n"] == 2
+    assert s["gate_triggers_n"] == s["gate_pairs_n"] + sum(s["gate_unscored"].values())
     assert s["primitive"] == 87.5
     assert s["collision_f1"] == pytest.approx(50.0)
     assert s["collision_accuracy"] == pytest.approx(100 * (T - 100) / T)
@@ -108,3 +109,30 @@ def test_gate_onsets_classify_every_scorable_trigger(family_a):
     assert (s["on_time"], s["late"], s["early"]) == (25.0, 50.0, 25.0)
     assert s["onset_median"] == 40.0 and s["onset_p90"] == pytest.approx(56.0)
     assert M.gate_timing([], [], [], d)["on_time"] is None
+
+
+def test_gate_unscored_counts_why_each_fired_guard_is_left_out(family_a):
+    """Every fired guard is either scored or left out for exactly one reason, and the counts follow the labels."""
+    prog = jax.tree.map(lambda x: x[0], family_a)
+    trig, t = _labels(family_a, 0)
+    fired = len(probe.spec_lib.guard_rows({k: np.asarray(v) for k, v in prog._asdict().items()}))
+    assert fired >= 1
+
+    def check(labels, reason):
+        u = probe.gate_unscored(prog, labels)
+        scored = probe.gate_onsets(prog, labels, labels)[0].size
+        assert u["fired"] == fired and scored + sum(u[r] for r in M.GATE_UNSCORED) == fired
+        if reason is not None:
+            assert u[reason] >= 1, (reason, u)
+        return u, scored
+
+    u, scored = check(trig, None)
+    assert scored == 1 and sum(u[r] for r in M.GATE_UNSCORED) == fired - 1
+    on_before = trig.copy()
+    on_before[t - 1, 1] = True                     # an earlier object of the same rule still open
+    assert check(on_before, "label_on_before")[1] == 0
+    closed = trig.copy()
+    closed[t + 2:, 1] = False                      # served within the delay: off at the read
+    assert check(closed, "label_off_after")[1] == 0
+    short = trig[:t + probe.GATE_DELAY]            # the episode ends before the read after
+    assert check(short, "episode_edge")[1] == 0

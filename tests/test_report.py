@@ -216,8 +216,12 @@ def test_eas_plot_draws_every_row_with_its_interval(tmp_path):
 def test_gate_timing_table_lists_the_classes():
     from eval import metrics as M
     g = M.gate_timing(np.array([False, False, True]), np.array([2, 40, 0]), np.array([True, False, True]), 5)
-    text = report.gate_timing_table({"R": {"gate_pairs_n": 3, "gate_timing": g}, "S": {"gate_paired": 50.0}})
+    un = {"label_on_before": 2, "label_off_after": 1, "episode_edge": 0}
+    text = report.gate_timing_table({"R": {"gate_pairs_n": 3, "gate_triggers_n": 6, "gate_unscored": un,
+                                           "gate_timing": g}, "S": {"gate_paired": 50.0}})
     lines = text.splitlines()
     assert len(lines) == 3 and "on before" in lines[0]                    # S has no timing: no line
-    assert lines[2] == "| R | 3 | 33.3 | 33.3 | 33.3 | 0.0 | 0.0 | 21.0 | 36.2 |"
+    assert lines[2] == "| R | 3 of 6 | 33.3 | 33.3 | 33.3 | 0.0 | 0.0 | 21.0 | 36.2 | 2 / 1 / 0 |"
+    old = report.gate_timing_table({"R": {"gate_pairs_n": 3, "gate_timing": g}})   # a report of older runs
+    assert old.splitlines()[2].startswith("| R | 3 | 33.3 |") and old.splitlines()[2].endswith("| – |")
     assert report.gate_timing_table({"S": {"gate_paired": 50.0}}) == ""
