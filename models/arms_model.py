@@ -186,7 +186,7 @@ def gate_logits(params: L.Params, cfg: ModelConfig, vis_tokens: jax.Array, vis_m
                 guard_tokens: jax.Array, guard_mask: jax.Array) -> jax.Array:
     """Visual tokens [Tv, width] + guard texts [G, Lg] int32 (mask [G, Lg]) -> [G] trigger logits."""
     return heads.gate_logits(params["gate"], cfg, vis_tokens, vis_mask,
-                             embed_tokens(params, cfg, guard_tokens), guard_mask)
+                             embed_tokens(params, cfg, guard_tokens), guard_mask, guard_tokens)
 
 
 def state_logits(params: L.Params, cfg: ModelConfig, vis_tokens: jax.Array, vis_mask: jax.Array,

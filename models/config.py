@@ -46,6 +46,10 @@ class ModelConfig:
     # Context-module heads (trigger gate, embodied-state head, retrieval scorer, arm-mode head).
     head_width: int = ranged(32, lo=1)
     head_heads: int = ranged(2, lo=1)
+    # How the trigger gate reads a guard's text (models.heads.gate_logits): "mean" = the mean token
+    # embedding as one query over the visual tokens; "match" = each word, read from its own bytes
+    # alone, against each visual token (best cosine), which carries over to unseen paraphrases.
+    gate_text: str = one_of("mean", ("mean", "match"))
     # Compute.
     dtype: str = one_of("float32", ("float32", "bfloat16", "float64"))  # float64: checks under jax.enable_x64
     remat: bool = False

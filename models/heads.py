@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from models import layers as L
+from models import tokenizer as tok
 from models.config import ModelConfig
 
 PRIMITIVES = ("idle", "reach", "grasp", "lift", "transport", "place", "release", "retreat")
@@ -66,23 +67,98 @@ def _text(p: L.Params, embeds: jax.Array, mask: jax.Array) -> jax.Array:
     return L.dense(p["fc2"], jax.nn.gelu(L.dense(p["fc1"], x), approximate=True))
 
 
+# ----------------------------------------------------------------------------- words
+
+# Bytes that end a word (the tokenizer is byte-level; special tokens end words too).
+WORD_SEPARATORS = " ,.:;!?"
+WORD_WINDOW = 9      # bytes a word feature sees: most object names whole ("tennis" is 6, "cucumber" 8)
+MATCH_TEMPERATURE = 0.1   # of the soft maximum over (word byte, visual token) cosines
+_SEP_IDS = tuple(tok.BYTE_OFFSET + ord(c) for c in WORD_SEPARATORS)
+
+
+def word_segments(ids: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Token ids [..., L] (mask [..., L]) -> (segment id i32[..., L], in_word bool[..., L]).
+
+    Consecutive word bytes share a segment; a separator or special token is a segment of its own
+    and not in a word; padding is not in a word."""
+    sep = (ids < tok.BYTE_OFFSET) | jnp.isin(ids, jnp.asarray(_SEP_IDS, ids.dtype)) | ~mask
+    seg = jnp.cumsum(sep.astype(jnp.int32), axis=-1) * 2 + sep.astype(jnp.int32)
+    return seg, ~sep
+
+
+def _within_word(x: jax.Array, seg: jax.Array, k: int) -> jax.Array:
+    """x [L, d], seg [L] -> [L, k * d]: each position's k-neighbourhood, zero outside its own word."""
+    n = x.shape[0]
+    xp = jnp.pad(x, ((k // 2, k // 2), (0, 0)))
+    sp = jnp.pad(seg, (k // 2, k // 2), constant_values=-1)
+    return jnp.concatenate([xp[o:o + n] * (sp[o:o + n] == seg)[:, None].astype(x.dtype) for o in range(k)], -1)
+
+
+def _words_init(key: jax.Array, d_in: int, width: int) -> L.Params:
+    k1, k2, k3 = jax.random.split(key, 3)
+    return {"norm": L.layernorm_init(d_in), "conv1": L.dense_init(k1, WORD_WINDOW * d_in, width),
+            "conv2": L.dense_init(k2, 3 * width, width), "out": L.dense_init(k3, width, width)}
+
+
+def word_features(p: L.Params, embeds: jax.Array, seg: jax.Array, in_word: jax.Array) -> jax.Array:
+    """A feature per byte from its own word alone (two convolutions that never cross a word's edge):
+    embeds [L, d], seg / in_word [L] (`word_segments`) -> [L, width], zero outside words. So a word
+    reads the same whatever the words around it, which is what lets a guard's object name be
+    recognised in a paraphrase never trained on."""
+    w = in_word[:, None].astype(embeds.dtype)
+    x = L.layernorm(p["norm"], embeds) * w
+    h = jax.nn.gelu(L.dense(p["conv1"], _within_word(x, seg, WORD_WINDOW)), approximate=True) * w
+    h = jax.nn.gelu(L.dense(p["conv2"], _within_word(h, seg, 3)), approximate=True) * w
+    return L.dense(p["out"], h) * w
+
+
+def _unit(x: jax.Array) -> jax.Array:
+    x = x.astype(jnp.float32)
+    return x * jax.lax.rsqrt((x * x).sum(-1, keepdims=True) + 1e-6)
+
+
 # ----------------------------------------------------------------------------- trigger gate
 
 def gate_init(key: jax.Array, cfg: ModelConfig) -> L.Params:
     k1, k2, k3 = jax.random.split(key, 3)
     hw = cfg.head_width
+    if cfg.gate_text == "match":
+        # a cosine in [-1, 1] scaled by 10 and shifted by -5: the gate starts mostly off
+        return {"words": _words_init(k1, cfg.width, hw), "vis_norm": L.layernorm_init(cfg.width),
+                "vis": L.dense_init(k2, cfg.width, hw), "log_scale": jnp.full((), jnp.log(10.0)),
+                "bias": jnp.full((), -5.0)}
     return {"text": _text_init(k1, cfg.width, hw), "xattn": _xattn_init(k2, cfg.width, hw),
             "norm": L.layernorm_init(hw), "logit": L.dense_init(k3, hw, 1)}
 
 
 def gate_logits(p: L.Params, cfg: ModelConfig, vis_tokens: jax.Array, vis_mask: jax.Array,
-                guard_embeds: jax.Array, guard_mask: jax.Array) -> jax.Array:
+                guard_embeds: jax.Array, guard_mask: jax.Array, guard_ids: Optional[jax.Array] = None
+                ) -> jax.Array:
     """One binary "this guard's condition holds now" logit per guard.
 
     vis_tokens [Tv, width], vis_mask [Tv]; guard_embeds [G, Lg, width] with
     guard_mask [G, Lg] (a guard with no valid token still gets a logit; the
-    caller masks inactive guards). Returns [G] float32.
+    caller masks inactive guards); guard_ids [G, Lg] the guards' token ids
+    (needed by `cfg.gate_text` "match"). Returns [G] float32.
+
+    gate_text "mean": the guard text's mean token embedding, through an MLP, is the query that
+    attends over the visual tokens. "match": every word of the guard (`word_features`) is compared
+    with every visual token (cosine); the logit is their soft maximum (log-sum-exp at
+    MATCH_TEMPERATURE), scaled and shifted.
     """
+    if cfg.gate_text == "match":
+        if guard_ids is None:
+            raise ValueError("guard_ids: model.gate_text 'match' reads the guards' words, got None")
+        seg, in_word = word_segments(guard_ids, guard_mask)
+        words = _unit(jax.vmap(lambda e, s, w: word_features(p["words"], e, s, w))(guard_embeds, seg, in_word))
+        vis = _unit(L.dense(p["vis"], L.layernorm(p["vis_norm"], vis_tokens)))
+        sim = jnp.einsum("glh,vh->glv", words, vis)
+        ok = in_word[:, :, None] & vis_mask[None, None, :]
+        # a soft maximum: every (word byte, visual token) pair gets gradient, so a class whose name is
+        # not its best match yet can still learn it (a hard max trains only the current best pair)
+        s = jnp.where(ok, sim, -1.0) / MATCH_TEMPERATURE
+        best = MATCH_TEMPERATURE * jax.nn.logsumexp(s.reshape(s.shape[0], -1), axis=-1)
+        return best * jnp.exp(p["log_scale"]) + p["bias"]
     query = _text(p["text"], guard_embeds, guard_mask)  # [G, hw]
     h = _xattn(p["xattn"], cfg.head_heads, query, vis_tokens, vis_mask)
     return L.dense(p["logit"], L.layernorm(p["norm"], h))[:, 0].astype(jnp.float32)

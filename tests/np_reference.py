@@ -203,6 +203,49 @@ def xattn(p, heads, queries, tokens, mask):
     return h + mlp(p["mlp"], layernorm(p["mlp_norm"], h))
 
 
+def word_features(p, embeds, ids, mask, window, separators, byte_offset):
+    """Loop form of heads.word_features: a byte's feature reads only the bytes of its own word."""
+    sep_ids = {byte_offset + ord(c) for c in separators}
+    in_word = np.array([bool(m) and i >= byte_offset and int(i) not in sep_ids for i, m in zip(ids, mask)])
+    word = np.cumsum(~in_word)                          # same value along one word's bytes
+
+    def conv(x, fc, k):
+        out = np.zeros((len(x), fc["w"].shape[1]))
+        for t in range(len(x)):
+            if not in_word[t]:
+                continue
+            cols = []
+            for o in range(-(k // 2), k // 2 + 1):
+                j = t + o
+                ok = 0 <= j < len(x) and in_word[j] and word[j] == word[t]
+                cols.append(x[j] if ok else np.zeros(x.shape[1]))
+            out[t] = gelu_tanh(dense(fc, np.concatenate(cols)))
+        return out
+    x = layernorm(p["norm"], embeds) * in_word[:, None]
+    h = conv(conv(x, p["conv1"], window), p["conv2"], 3)
+    return dense(p["out"], h) * in_word[:, None], in_word
+
+
+def gate_logits_match(p, vis, vis_mask, guard_embeds, guard_ids, guard_mask, window, separators, byte_offset,
+                      temperature):
+    """heads.gate_logits with gate_text "match": the soft maximum of the cosines of a guard word and a
+    visual token."""
+    unit = lambda x: x / np.sqrt((x * x).sum(-1, keepdims=True) + 1e-6)  # noqa: E731
+    v = unit(dense(p["vis"], layernorm(p["vis_norm"], vis)))[vis_mask]
+    out = []
+    for e, i, m in zip(guard_embeds, guard_ids, guard_mask):
+        f, in_word = word_features(p["words"], e, i, m, window, separators, byte_offset)
+        sims = (unit(f)[in_word] @ v.T).ravel()
+        if not sims.size:
+            sims = np.array([-1.0])
+        # masked pairs count -1 in the soft maximum, as in the model
+        n_masked = len(f) * len(vis) - sims.size
+        z = np.concatenate([sims, np.full(n_masked, -1.0)]) / temperature
+        best = temperature * (z.max() + np.log(np.exp(z - z.max()).sum()))
+        out.append(best * np.exp(p["log_scale"]) + p["bias"])
+    return np.array(out)
+
+
 def gate_logits(p, cfg, vis, vis_mask, guard_embeds, guard_mask):
     pooled = np.stack([e[m].mean(0) if m.any() else np.zeros(e.shape[-1]) for e, m in zip(guard_embeds, guard_mask)])
     x = layernorm(p["text"]["norm"], pooled)

@@ -11,7 +11,7 @@ import pytest
 from arms_jax.plumbing.errors import ConfigError
 from arms_jax.plumbing.sections import check_section
 from models import arms_model as M
-from models import gemma, heads, vit
+from models import gemma, heads, tokenizer, vit
 from models.config import PRESETS, ModelConfig
 from models.counts import OPENPI_SUBTREES, count_params, param_shapes
 from tests import np_reference as R
@@ -175,6 +175,35 @@ def test_gate_matches_numpy_and_is_per_guard(params, inputs):
     assert rel_err(got, want) < 1e-5
     perm = jnp.array([2, 0, 1])
     np.testing.assert_allclose(np.asarray(f(g_tok[perm], g_mask[perm])), np.asarray(got)[perm], rtol=1e-6)
+
+
+def test_match_gate_matches_numpy_and_reads_each_word_alone(inputs):
+    """gate_text "match" against a float64 loop reference, and its defining property: a word's
+    features do not change when the words around it do (an object name reads the same in any
+    paraphrase)."""
+    cfg = dataclasses.replace(CFG, gate_text="match")
+    p = randomise(param_shapes(cfg))
+    vis, vm = M.encode_images(p, cfg, inputs["images"], jnp.array([True, False]))
+    texts = ["if you see an apple, stow it", "any plum that turns up goes in the bin", "ok"]
+    ids, mask = (jnp.asarray(a) for a in tokenizer.encode_batch(texts, 48))
+    f = jax.jit(lambda t, gm: M.gate_logits(p, cfg, vis, vm, t, gm))
+    got = f(ids, mask)
+    want = R.gate_logits_match(R.to_np(p["gate"]), np.asarray(vis, np.float64), np.asarray(vm),
+                               np.asarray(M.embed_tokens(p, cfg, ids), np.float64), np.asarray(ids),
+                               np.asarray(mask), heads.WORD_WINDOW, heads.WORD_SEPARATORS,
+                               tokenizer.BYTE_OFFSET, heads.MATCH_TEMPERATURE)
+    assert rel_err(got, want) < 1e-5
+    feats = jax.jit(lambda t, m: heads.word_features(p["gate"]["words"], M.embed_tokens(p, cfg, t),
+                                                     *heads.word_segments(t, m)))
+    a_ids, a_m = (jnp.asarray(x) for x in tokenizer.encode("keep an eye out: once an apple is here", 48))
+    b_ids, b_m = (jnp.asarray(x) for x in tokenizer.encode("whenever an apple shows up, stow it", 48))
+    fa, fb = feats(a_ids, a_m), feats(b_ids, b_m)
+    ia = 1 + "keep an eye out: once an apple is here".index("apple")   # + 1: the BOS token
+    ib = 1 + "whenever an apple shows up, stow it".index("apple")
+    np.testing.assert_allclose(np.asarray(fa[ia:ia + 5]), np.asarray(fb[ib:ib + 5]), rtol=1e-5, atol=1e-6)
+    assert float(jnp.abs(fa[1:5]).sum()) > 0 and float(jnp.abs(fa[ia - 1]).sum()) == 0.0   # a space has no feature
+    with pytest.raises(ValueError, match="guard_ids"):
+        heads.gate_logits(p["gate"], cfg, vis, vm, M.embed_tokens(p, cfg, ids), mask)
 
 
 def test_state_and_retrieval_heads(params, inputs):
