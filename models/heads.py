@@ -73,6 +73,7 @@ def _text(p: L.Params, embeds: jax.Array, mask: jax.Array) -> jax.Array:
 WORD_SEPARATORS = " ,.:;!?"
 WORD_WINDOW = 9      # bytes a word feature sees: most object names whole ("tennis" is 6, "cucumber" 8)
 MATCH_TEMPERATURE = 0.1   # of the soft maximum over (word byte, visual token) cosines
+_MASKED_PAIR = -1e4       # a masked pair's cosine / temperature: no weight in the soft maximum
 _SEP_IDS = tuple(tok.BYTE_OFFSET + ord(c) for c in WORD_SEPARATORS)
 
 
@@ -156,7 +157,8 @@ def gate_logits(p: L.Params, cfg: ModelConfig, vis_tokens: jax.Array, vis_mask: 
         ok = in_word[:, :, None] & vis_mask[None, None, :]
         # a soft maximum: every (word byte, visual token) pair gets gradient, so a class whose name is
         # not its best match yet can still learn it (a hard max trains only the current best pair)
-        s = jnp.where(ok, sim, -1.0) / MATCH_TEMPERATURE
+        # (padding and separators drop out: exp(-1e4) is 0, so the logit does not depend on the text's length)
+        s = jnp.where(ok, sim / MATCH_TEMPERATURE, _MASKED_PAIR)
         best = MATCH_TEMPERATURE * jax.nn.logsumexp(s.reshape(s.shape[0], -1), axis=-1)
         return best * jnp.exp(p["log_scale"]) + p["bias"]
     query = _text(p["text"], guard_embeds, guard_mask)  # [G, hw]

@@ -227,7 +227,7 @@ def word_features(p, embeds, ids, mask, window, separators, byte_offset):
 
 
 def gate_logits_match(p, vis, vis_mask, guard_embeds, guard_ids, guard_mask, window, separators, byte_offset,
-                      temperature):
+                      temperature, masked=-1e4):
     """heads.gate_logits with gate_text "match": the soft maximum of the cosines of a guard word and a
     visual token."""
     unit = lambda x: x / np.sqrt((x * x).sum(-1, keepdims=True) + 1e-6)  # noqa: E731
@@ -235,13 +235,11 @@ def gate_logits_match(p, vis, vis_mask, guard_embeds, guard_ids, guard_mask, win
     out = []
     for e, i, m in zip(guard_embeds, guard_ids, guard_mask):
         f, in_word = word_features(p["words"], e, i, m, window, separators, byte_offset)
-        sims = (unit(f)[in_word] @ v.T).ravel()
-        if not sims.size:
-            sims = np.array([-1.0])
-        # masked pairs count -1 in the soft maximum, as in the model
-        n_masked = len(f) * len(vis) - sims.size
-        z = np.concatenate([sims, np.full(n_masked, -1.0)]) / temperature
-        best = temperature * (z.max() + np.log(np.exp(z - z.max()).sum()))
+        z = (unit(f)[in_word] @ v.T).ravel() / temperature
+        if z.size:
+            best = temperature * (z.max() + np.log(np.exp(z - z.max()).sum()))
+        else:                                       # nothing to match: every pair at the masked value
+            best = temperature * (masked + np.log(len(f) * len(vis)))
         out.append(best * np.exp(p["log_scale"]) + p["bias"])
     return np.array(out)
 

@@ -193,6 +193,8 @@ def test_match_gate_matches_numpy_and_reads_each_word_alone(inputs):
                                np.asarray(mask), heads.WORD_WINDOW, heads.WORD_SEPARATORS,
                                tokenizer.BYTE_OFFSET, heads.MATCH_TEMPERATURE)
     assert rel_err(got, want) < 1e-5
+    longer = [jnp.asarray(a) for a in tokenizer.encode_batch(texts, 80)]     # more padding: same logits
+    np.testing.assert_allclose(np.asarray(M.gate_logits(p, cfg, vis, vm, *longer)), np.asarray(got), rtol=1e-5)
     feats = jax.jit(lambda t, m: heads.word_features(p["gate"]["words"], M.embed_tokens(p, cfg, t),
                                                      *heads.word_segments(t, m)))
     a_ids, a_m = (jnp.asarray(x) for x in tokenizer.encode("keep an eye out: once an apple is here", 48))
