@@ -59,15 +59,23 @@ def guard_texts(split: str, n: int, seed: int, instr_len: int = TEXT_LEN) -> dic
             "paraphrase": np.array(para), "urgency": np.array(urg), "by_class": by_class, "target": np.array(target)}
 
 
-def scores(logits: np.ndarray, label: np.ndarray) -> dict[str, float]:
-    """[n, C] gate logits vs bool labels -> accuracy / recall / fpr / exact (percent), bce."""
+def scores(logits: np.ndarray, label: np.ndarray) -> dict:
+    """[n, C] gate logits vs bool labels -> accuracy / recall / fpr / exact (percent), bce, and
+    "wrongly_lit": the class lit most often where it does not match ({"class", "percent"} of the
+    n guards; None if none is)."""
+    from sim_mjx import objects
+
     pred, lab = np.asarray(logits) > 0, np.asarray(label, bool)
     x = np.asarray(logits, np.float64)
     bce = np.maximum(x, 0) - x * lab + np.log1p(np.exp(-np.abs(x)))
+    wrong = (pred & ~lab).sum(0)
+    c = int(np.argmax(wrong)) if wrong.size else 0
+    names = objects.CLASS_NAMES if lab.shape[1] == len(objects.CLASS_NAMES) else tuple(map(str, range(lab.shape[1])))
     return {"accuracy": 100 * float((pred == lab).mean()),
             "recall": 100 * float(pred[lab].mean()) if lab.any() else None,
             "fpr": 100 * float(pred[~lab].mean()) if (~lab).any() else None,
-            "exact": 100 * float((pred == lab).all(1).mean()), "bce": float(bce.mean()), "n": int(len(lab))}
+            "exact": 100 * float((pred == lab).all(1).mean()), "bce": float(bce.mean()), "n": int(len(lab)),
+            "wrongly_lit": {"class": names[c], "percent": 100 * float(wrong[c]) / len(lab)} if wrong.any() else None}
 
 
 def train_gate(model_cfg, steps: int, batch: int, lr: float, seed: int, train_set: dict, progress: bool = True,
@@ -155,10 +163,15 @@ def target_table(rows: Sequence[dict]) -> str:
     rows = [r for r in rows if r["group"].startswith("target ")]
     texts = list(dict.fromkeys(r["gate_text"] for r in rows))
     by = {(r["group"][7:], r["gate_text"]): r for r in rows}
-    lines = ["| guard names | guards | " + " | ".join(f"{t}: recall | {t}: exact" for t in texts) + " |",
-             "|---|---:|" + "---:|---:|" * len(texts)]
+    lines = ["| guard names | guards | " + " | ".join(f"{t}: recall | {t}: exact | {t}: most often lit wrongly"
+                                                   for t in texts) + " |",
+             "|---|---:|" + "---:|---:|---|" * len(texts)]
+
+    def lit(r):
+        w = r.get("wrongly_lit")
+        return f"{w['class']} ({fmt(w['percent'])} %)" if w else "–"
     for name in sorted({g for g, _ in by}, key=lambda g: (g.startswith("category"), g)):
-        cells = [f"{fmt(by[name, t]['recall'])} | {fmt(by[name, t]['exact'])}" for t in texts]
+        cells = [f"{fmt(by[name, t]['recall'])} | {fmt(by[name, t]['exact'])} | {lit(by[name, t])}" for t in texts]
         lines.append(f"| {name} | {by[name, texts[0]]['n']} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

@@ -32,6 +32,8 @@ def test_scores_against_known_answers():
     logits = np.array([[2.0, -1.0, 1.0], [-3.0, 4.0, -2.0]])     # one false positive in guard 0
     s = P.scores(logits, label)
     assert s["recall"] == 100.0 and s["fpr"] == 25.0 and s["exact"] == 50.0
+    assert s["wrongly_lit"] == {"class": "2", "percent": 50.0}     # class 2, in one guard of two
+    assert P.scores(logits, logits > 0)["wrongly_lit"] is None
     assert s["accuracy"] == pytest.approx(100 * 5 / 6) and s["n"] == 2
     assert s["bce"] == pytest.approx(np.mean(np.log1p(np.exp(-np.abs(logits))) + np.maximum(logits, 0)
                                              - logits * label))
