@@ -59,18 +59,16 @@ def guard_texts(split: str, n: int, seed: int, instr_len: int = TEXT_LEN) -> dic
             "paraphrase": np.array(para), "urgency": np.array(urg), "by_class": by_class, "target": np.array(target)}
 
 
-def scores(logits: np.ndarray, label: np.ndarray) -> dict:
+def scores(logits: np.ndarray, label: np.ndarray, names: Sequence[str] | None = None) -> dict:
     """[n, C] gate logits vs bool labels -> accuracy / recall / fpr / exact (percent), bce, and
-    "wrongly_lit": the class lit most often where it does not match ({"class", "percent"} of the
-    n guards; None if none is)."""
-    from sim_mjx import objects
-
+    "wrongly_lit": the class lit most often where it does not match ({"class" (its name in `names`,
+    default its index), "percent"} of the n guards; None if none is)."""
     pred, lab = np.asarray(logits) > 0, np.asarray(label, bool)
     x = np.asarray(logits, np.float64)
     bce = np.maximum(x, 0) - x * lab + np.log1p(np.exp(-np.abs(x)))
     wrong = (pred & ~lab).sum(0)
     c = int(np.argmax(wrong)) if wrong.size else 0
-    names = objects.CLASS_NAMES if lab.shape[1] == len(objects.CLASS_NAMES) else tuple(map(str, range(lab.shape[1])))
+    names = tuple(names) if names is not None else tuple(map(str, range(lab.shape[1])))
     return {"accuracy": 100 * float((pred == lab).mean()),
             "recall": 100 * float(pred[lab].mean()) if lab.any() else None,
             "fpr": 100 * float(pred[~lab].mean()) if (~lab).any() else None,
@@ -136,6 +134,7 @@ def run(gate_texts: Sequence[str], preset: str = "compact", steps: int = 3000, b
         schedule: str = "constant") -> list[dict]:
     """One row per (gate_text, split[, group]): `scores` plus identifying fields."""
     from models.config import PRESETS
+    from sim_mjx import objects
 
     train_set = guard_texts("train", n_train, seed)
     evals = {"train": guard_texts("train", n_eval, seed + 1), "heldout": guard_texts("heldout", n_eval, seed + 2)}
@@ -147,13 +146,14 @@ def run(gate_texts: Sequence[str], preset: str = "compact", steps: int = 3000, b
                 "seed": seed}
         for split, d in evals.items():
             lg = np.asarray(logits(params, d["ids"], d["mask"]))
-            rows.append({**base, "split": split, "group": "all", **scores(lg, d["label"])})
+            rows.append({**base, "split": split, "group": "all", **scores(lg, d["label"], objects.CLASS_NAMES)})
             if split == "heldout":
                 for col in ("paraphrase", "urgency", "by_class", "target"):
                     for v in np.unique(d[col]):
                         sel = d[col] == v
                         name = f"{col} {int(v)}" if col != "target" else f"target {v}"
-                        rows.append({**base, "split": split, "group": name, **scores(lg[sel], d["label"][sel])})
+                        rows.append({**base, "split": split, "group": name,
+                                     **scores(lg[sel], d["label"][sel], objects.CLASS_NAMES)})
     return rows
 
 

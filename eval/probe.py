@@ -126,10 +126,10 @@ def probe_scores(records: dict, programs, episodes: Sequence[int] = (), delay: i
     "recall_n", "primitive", "collision_accuracy", "collision_f1", ...} (None where nothing is scorable).
     """
     E = records["trigger"].shape[0]
-    got = [gate_onsets(jax.tree.map(lambda x: x[i], programs), records["trigger"][i], records["read_gate_on"][i],
-                       delay) for i in range(E)]
+    progs = [jax.tree.map(lambda x: x[i], programs) for i in range(E)]
+    got = [gate_onsets(progs[i], records["trigger"][i], records["read_gate_on"][i], delay) for i in range(E)]
     before, onset, after = (np.concatenate([g[k] for g in got]) for k in range(3))
-    unscored = [gate_unscored(jax.tree.map(lambda x: x[i], programs), records["trigger"][i], delay) for i in range(E)]
+    unscored = [gate_unscored(progs[i], records["trigger"][i], delay) for i in range(E)]
     open_recall = records["recall_target"] >= 0
     coll = metrics.collision_scores(records["read_collision"].reshape(-1), records["collision"].reshape(-1))
     return {"gate_paired": metrics.gate_paired_accuracy(before, after), "gate_pairs_n": int(before.size),
