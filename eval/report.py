@@ -173,17 +173,18 @@ def eas_by_family_png(results: Mapping[str, dict]) -> bytes:
         fig, ax = plt.subplots(figsize=(1.6 + 1.2 * len(groups) * max(1, len(names)) / 4, 3.6))
         width = 0.8 / max(1, len(names))
         x = np.arange(len(groups))
+        colours = plt.get_cmap("tab10" if len(names) <= 10 else "tab20")   # one colour per row, never reused
         for i, n in enumerate(names):
             s = results[n]
             bars = [bar(s["families"].get(f)) for f in FAMILIES] + [bar(s["overall"])]
-            ax.bar(x + i * width - 0.4 + width / 2, [b[0] for b in bars], width, label=n,
+            ax.bar(x + i * width - 0.4 + width / 2, [b[0] for b in bars], width, label=n, color=colours(i % 20),
                    yerr=np.array([[b[1] for b in bars], [b[2] for b in bars]]), error_kw={"elinewidth": 0.6,
                                                                                        "capsize": 1.5})
         ax.set_xticks(x)
         ax.set_xticklabels(groups)
         ax.set_ylabel("EAS (%)")
         ax.set_ylim(0, 100)
-        ax.legend(fontsize=6, ncol=2)
+        ax.legend(fontsize=6, ncol=1, loc="upper left", bbox_to_anchor=(1.0, 1.0))   # outside: hides no bar
         fig.tight_layout()
         return fig
     return _plot_png(draw)
