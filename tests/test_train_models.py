@@ -156,3 +156,41 @@ def test_cli_trains_rows_and_eval_finds_their_models(data, tmp_path):
     assert arms_main(["export", str(tmp_path / "nothing"), "--format", "safetensors"]) == 1
     assert arms_main(["train", "--preset", "tiny", "--data", str(data), "--out", str(tmp_path / "z"),
                       "--rows", "ARMS", "--row", "SwitchVLA", *over]) == 1
+
+
+def test_seeds_are_instances_that_differ_in_their_initialisation_only(data, tmp_path, together):
+    cfg, root, res = together
+    seeded = loop.train(cfg, data, tmp_path / "s", seeds=[0, 3], progress=False)
+    assert seeded.models == ("seed0", "seed3") and seeded.step == 6
+    # seed 0 is train.seed's instance (the `together` ARMS model, which equals its own run); seed 3 a
+    # plain run with train.init_seed 3
+    alone3 = loop.train(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, init_seed=3)), data,
+                        tmp_path / "a3", progress=False)
+    for i, alone in enumerate((step_lib.unstack_state(res.state, 0), alone3.state)):
+        a_p, m_p = _comparable(alone.params), _comparable(step_lib.unstack_state(seeded.state, i).params)
+        for k in a_p:
+            np.testing.assert_allclose(m_p[k], a_p[k], rtol=1e-4, atol=2e-5, err_msg=f"seed {(0, 3)[i]} {k}")
+    # the two instances are different models (another initialisation), trained on the same batches
+    p0, p3 = (_comparable(step_lib.unstack_state(seeded.state, i).params) for i in (0, 1))
+    assert sum(not np.allclose(p0[k], p3[k]) for k in p0) > len(p0) // 2
+    a = [(r["split"], r["step"]) for r in read_jsonl(tmp_path / "s" / "seed0" / "metrics.jsonl")]
+    assert a == [(r["split"], r["step"]) for r in read_jsonl(tmp_path / "s" / "seed3" / "metrics.jsonl")]
+    ck = checkpoint.restore(tmp_path / "s" / "seed3" / "checkpoints")
+    assert ck.config["train"]["init_seed"] == 3 and ck.config["train"]["seed"] == cfg.train.seed
+    assert loop.init_seed(cfg) == cfg.train.seed
+
+
+def test_seeds_lay_out_each_instance_as_a_rows_run(tmp_path):
+    cfg = tiny_cfg()
+    models = loop._models_of(cfg, tmp_path, _variants(cfg), [1, 2])
+    assert [(m.name, m.run_dir.relative_to(tmp_path).as_posix(), m.cfg.train.init_seed) for m in models] == [
+        ("seed1/arms", "seed1/arms", 1), ("seed1/rc", "seed1/rc", 1),
+        ("seed2/arms", "seed2/arms", 2), ("seed2/rc", "seed2/rc", 2)]
+    for bad in ([], [1, 1], [-2]):
+        with pytest.raises(ConfigError, match="--seeds"):
+            loop._models_of(cfg, tmp_path, None, bad)
+    from arms_jax.commands.train import parse_seeds
+    assert parse_seeds("0, 4,2") == [0, 4, 2]
+    for bad in ("a,1", "1,1", "", "-1"):
+        with pytest.raises(ConfigError, match="--seeds"):
+            parse_seeds(bad)

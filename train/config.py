@@ -66,6 +66,9 @@ class TrainConfig:
     batch_size: int = ranged(32, lo=1)
     lr: float = ranged(2.5e-5, lo=0.0, lo_open=True)
     seed: int = 0
+    # Seed of the initial params alone (-1: `seed`). Instances of one recipe that differ only here see the
+    # same streams, batches and step keys (`arms train --seeds`).
+    init_seed: int = ranged(-1, lo=-1)
     schedule: str = one_of("warmup_cosine", ("warmup_cosine", "linear", "constant"))
     warmup_steps: int = ranged(1000, lo=0)
     # Learning rate at the end of the decay, as a fraction of `lr` (cosine/linear).

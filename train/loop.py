@@ -54,7 +54,7 @@ import json
 import time
 import warnings
 from pathlib import Path
-from typing import Any, Callable, Mapping, Optional
+from typing import Any, Callable, Mapping, Optional, Sequence
 
 import jax
 import numpy as np
@@ -246,20 +246,40 @@ class _Model:
         return self.run_dir / CKPT_DIR
 
 
-def _models_of(cfg: config_lib.RunConfig, run_dir: Path, variants: Optional[Mapping[str, Any]]) -> list[_Model]:
-    """The models a run trains: `cfg` into run_dir, or one per variant into run_dir/<name>; variants
-    must differ only in the switched policy fields (they share one compiled step)."""
-    if variants is None:
+def init_seed(cfg: config_lib.RunConfig) -> int:
+    """The seed of a run's initial params: train.init_seed, or train.seed when it is -1."""
+    return cfg.train.seed if cfg.train.init_seed < 0 else cfg.train.init_seed
+
+
+def seed_dir(seed: int) -> str:
+    """The folder of one instance of `train(..., seeds=...)` under the run directory."""
+    return f"seed{seed}"
+
+
+def _models_of(cfg: config_lib.RunConfig, run_dir: Path, variants: Optional[Mapping[str, Any]],
+               seeds: Optional[Sequence[int]] = None) -> list[_Model]:
+    """The models a run trains: `cfg` into run_dir, or one per variant into run_dir/<name>, each of
+    them once per init seed into run_dir/seed<s>[/<name>]; variants must differ only in the switched
+    policy fields (they share one compiled step)."""
+    if seeds is not None:
+        seeds = [int(s) for s in seeds]
+        if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+            raise ConfigError(f"--seeds: expected distinct seeds >= 0, got {seeds}")
+    if variants is None and seeds is None:
         return [_Model("", cfg, run_dir)]
-    if not variants:
+    if variants is not None and not variants:
         raise ConfigError("variants: expected at least one {name: policy config}")
     from arms_jax.policy import canonical_config
     out = []
-    for name, pc in variants.items():
-        if not name or "/" in name or name.startswith("."):
-            raise ConfigError(f"variants: expected a plain folder name, got {name!r}")
-        out.append(_Model(name, dataclasses.replace(cfg, policy=pc), run_dir / name))
-        config_lib.validate(out[-1].cfg)
+    for s in (seeds if seeds is not None else [None]):
+        base = cfg if s is None else dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, init_seed=s))
+        root = run_dir if s is None else run_dir / seed_dir(s)
+        for name, pc in (variants if variants is not None else {"": cfg.policy}).items():
+            if variants is not None and (not name or "/" in name or name.startswith(".")):
+                raise ConfigError(f"variants: expected a plain folder name, got {name!r}")
+            label = "/".join(x for x in (None if s is None else seed_dir(s), name) if x)
+            out.append(_Model(label, dataclasses.replace(base, policy=pc), root / name if name else root))
+            config_lib.validate(out[-1].cfg)
     first = canonical_config(out[0].cfg.policy)
     for m in out[1:]:
         other = canonical_config(m.cfg.policy)
@@ -299,7 +319,7 @@ def train(cfg: config_lib.RunConfig, data_dir: Optional[str | Path], run_dir: st
           stop_at: Optional[int] = None, batch_hook: Optional[Callable[[int, dict], dict]] = None,
           devices: Optional[list] = None, progress: Optional[bool] = None,
           source: Optional[Callable[[int, int], Any]] = None, time_limit: Optional[float] = None,
-          variants: Optional[Mapping[str, Any]] = None) -> RunResult:
+          variants: Optional[Mapping[str, Any]] = None, seeds: Optional[Sequence[int]] = None) -> RunResult:
     """Train `cfg` on the dataset in `data_dir` (or on `source`), writing into `run_dir`.
 
     resume: continue from the latest checkpoint of run_dir (its config must match, except
@@ -314,6 +334,9 @@ def train(cfg: config_lib.RunConfig, data_dir: Optional[str | Path], run_dir: st
     keys (train.step, several models), each a run of its own in run_dir/<name> (config.json with
     its policy section, metrics.jsonl, checkpoints); they may differ only in the switched fields
     (arms_jax.policy.SWITCHED). The result's state then has a leading model axis, in that order.
+    seeds: train every model (the plain run's, or each variant's) once per init seed, all in the same
+    step: instance s goes to run_dir/seed<s>[/<name>] with train.init_seed s, so instances differ in
+    their initial params only (the same streams, batches and step keys, from train.seed).
     """
     config_lib.validate(cfg)
     if time_limit is not None and not time_limit > 0:
@@ -322,8 +345,8 @@ def train(cfg: config_lib.RunConfig, data_dir: Optional[str | Path], run_dir: st
     if source is None and data_dir is None:
         raise ConfigError("--data: expected a dataset folder (or a live source: --source live)")
     run_dir = Path(run_dir)
-    models = _models_of(cfg, run_dir, variants)
-    multi = len(models) if variants is not None else 0
+    models = _models_of(cfg, run_dir, variants, seeds)
+    multi = len(models) if variants is not None or seeds is not None else 0
     _check_run_dirs(models, resume)
     for m in models:
         m.run_dir.mkdir(parents=True, exist_ok=True)
@@ -345,9 +368,11 @@ def train(cfg: config_lib.RunConfig, data_dir: Optional[str | Path], run_dir: st
 
     opt = step_lib.make_optimizer(tcfg)
     # The policy's params tree, its action quantiles set from the dataset (frozen: train.batch.FROZEN);
-    # several models start from the same initialisation (each one's own run would).
-    one = lambda st: step_lib.init_state(B.init_params(tables, jax.random.PRNGKey(tcfg.seed), st), opt)  # noqa: E731
-    fresh = (lambda st: step_lib.stack_states([one(st)] * multi)) if multi else one  # noqa: E731
+    # several models start from their init seed's initialisation (each one's own run would; the
+    # variants of one seed share it).
+    one = lambda st, seed=init_seed(cfg): step_lib.init_state(  # noqa: E731
+        B.init_params(tables, jax.random.PRNGKey(seed), st), opt)
+    fresh = (lambda st: step_lib.stack_states([one(st, init_seed(m.cfg)) for m in models])) if multi else one  # noqa: E731
     unit = normalize.NormStats(*(np.full(14, v, np.float32) for v in (0.0, 1.0, -1.0, 1.0)))
     shape = jax.eval_shape(fresh, unit)
     shardings = step_lib.state_shardings(shape, mesh)

@@ -38,6 +38,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "comma-separated row names; rows that train identically share a model "
                         "(eval/row_runs.py); --out RUNS gets one run per model and rows.json, and "
                         "arms eval --ckpt RUNS gives each row its own model")
+    p.add_argument("--seeds", default=None, metavar="S,S,...",
+                   help="train the run (or every --rows model) once per init seed, in the same vmapped step: "
+                        "--out RUNS gets RUNS/seed<S> per instance, each an ordinary run (or --rows run) with "
+                        "train.init_seed S; instances differ in their initial params only (the same streams, "
+                        "batches and step keys, from train.seed), so they show how much a result depends on "
+                        "the training instance")
 
 
 def oom_hint(args: argparse.Namespace) -> str:
@@ -74,6 +80,18 @@ def make_source(cfg, source: str, data: str | None, run_dir: str, progress):
     return factory
 
 
+def parse_seeds(text: str) -> list[int]:
+    """--seeds "0,1,2" -> [0, 1, 2] (distinct integers >= 0)."""
+    from arms_jax.plumbing.errors import ConfigError
+    try:
+        seeds = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise ConfigError(f"--seeds: expected comma-separated integers, got {text!r}") from None
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise ConfigError(f"--seeds: expected distinct integers >= 0, got {text!r}")
+    return seeds
+
+
 def run(args: argparse.Namespace) -> int:
     from arms_jax import config
     from arms_jax.plumbing import compile_cache
@@ -94,6 +112,7 @@ def run(args: argparse.Namespace) -> int:
         from eval import baselines
         baselines.check_trainable(args.row, "--row")
         cfg = dataclasses.replace(cfg, policy=baselines.row_config(args.row, cfg.policy))
+    seeds = parse_seeds(args.seeds) if args.seeds is not None else None
     if args.steps is not None:
         cfg = config.override(cfg, {"train.steps": args.steps})
     if args.dagger is not None:
@@ -101,15 +120,19 @@ def run(args: argparse.Namespace) -> int:
     compile_cache.enable()
     progress = False if args.no_progress else None
     source = make_source(cfg, args.source or "mcap", args.data, args.out, progress)
+    if (variants is not None or seeds is not None) and cfg.train.dagger_rounds > 0:
+        from arms_jax.plumbing.errors import ConfigError
+        raise ConfigError(f"{'--rows' if variants is not None else '--seeds'}: DAgger rolls out one policy; train "
+                          f"several models with --source live or --data")
     if variants is not None:
-        if cfg.train.dagger_rounds > 0:
-            from arms_jax.plumbing.errors import ConfigError
-            raise ConfigError("--rows: DAgger rolls out one policy; train several rows with --source live or --data")
         for name, (_, rows) in plan.items():
             print(f"arms train: model {name} for {', '.join(rows)}", file=sys.stderr)
-        row_runs.write(args.out, plan)
+        from pathlib import Path
+        for root in ([Path(args.out)] if seeds is None else [Path(args.out) / loop.seed_dir(s) for s in seeds]):
+            row_runs.write(root, plan)
     result = loop.train(cfg, args.data, args.out, resume=args.resume, stop_at=args.stop_at,
-                        progress=progress, source=source, time_limit=args.time_limit, variants=variants)
+                        progress=progress, source=source, time_limit=args.time_limit, variants=variants,
+                        seeds=seeds)
     val = result.last_val or {}
     line = f"arms train: step {result.step}"
     if result.step < cfg.train.steps:
@@ -118,7 +141,8 @@ def run(args: argparse.Namespace) -> int:
     if "total" in val:
         line += f", val loss {val['total']:.4f}"
     if result.models:
-        line += f"; {len(result.models)} models in {args.out} (rows.json: which row is which)"
+        line += f"; {len(result.models)} models in {args.out}"
+        line += " (rows.json: which row is which)" if variants is not None else ""
     else:
         line += f"; checkpoint {result.checkpoint}"
     print(line, file=sys.stderr)
