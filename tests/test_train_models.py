@@ -194,3 +194,18 @@ def test_seeds_lay_out_each_instance_as_a_rows_run(tmp_path):
     for bad in ("a,1", "1,1", "", "-1"):
         with pytest.raises(ConfigError, match="--seeds"):
             parse_seeds(bad)
+
+
+def test_cli_seeds_with_rows_nest_one_rows_run_per_instance(data, tmp_path):
+    out = tmp_path / "runs"
+    over = [f"--{k}={v}" for k, v in {**DATA, "train.batch_size": "4", "train.eval_batches": "1"}.items()]
+    assert arms_main(["train", "--preset", "tiny", "--data", str(data), "--steps", "0", "--out", str(out),
+                      "--no-progress", "--rows", "ARMS,SwitchVLA", "--seeds", "1,2", *over]) == 0
+    for s in (1, 2):
+        doc = json.loads((out / f"seed{s}" / "rows.json").read_text())
+        assert doc["models"] == {"arms": ["ARMS"], "switchvla": ["SwitchVLA"]}
+        assert row_runs.resolve(out / f"seed{s}", None)[0] == str(out / f"seed{s}" / "arms")
+        cfg = json.loads((out / f"seed{s}" / "switchvla" / "config.json").read_text())
+        assert cfg["train"]["init_seed"] == s
+    assert arms_main(["train", "--preset", "tiny", "--data", str(data), "--out", str(tmp_path / "z"),
+                      "--seeds", "1,x", *over]) == 1
