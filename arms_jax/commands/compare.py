@@ -1,16 +1,25 @@
-"""`arms compare A B`: two evaluations' rows, episode by episode (eval.compare_runs)."""
+"""`arms compare A B`: two evaluations' rows, episode by episode (eval.compare_runs); `arms compare
+--instances R1 R2 ...`: several training instances of one recipe on the same episodes (eval.instances)."""
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
 HELP = ("compare two `arms eval` outputs episode by episode: each row's EAS in both, the difference and "
-        "the exact McNemar test on the episodes both ran")
+        "the exact McNemar test on the episodes both ran; with --instances, k evaluations of k training "
+        "instances: each row's EAS per instance, mean, sd and range")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("a", help="run A: an `arms eval` output directory (episodes.jsonl) or that file")
-    p.add_argument("b", help="run B, likewise")
+    p.add_argument("runs", nargs="+", metavar="RUN",
+                   help="run A and run B: `arms eval` output directories (episodes.jsonl) or those files; "
+                        "with --instances, two or more")
+    p.add_argument("--instances", action="store_true",
+                   help="the runs are instances of one recipe (e.g. `arms train --seeds`) on the same episodes: "
+                        "each row's EAS per instance and family, mean ± sd and range over the instances")
+    p.add_argument("--against", default=None, metavar="ROW",
+                   help="with --instances: each row's paired difference from ROW in every instance, and whether "
+                        "all instances agree on its sign")
     p.add_argument("--row", action="append", default=None, metavar="ROW",
                    help="a row of A to compare (repeatable; default: every row both runs have)")
     p.add_argument("--row-b", action="append", default=None, metavar="ROW",
@@ -23,6 +32,14 @@ def run(args: argparse.Namespace) -> int:
     from arms_jax.plumbing.metrics_log import JsonlWriter
     from arms_jax.plumbing.rundir import atomic_write_text
     from eval import compare_runs as cr
+    if args.instances:
+        return _instances(args)
+    if args.against:
+        raise ConfigError("--against: expected it with --instances")
+    if len(args.runs) != 2:
+        raise ConfigError(f"arms compare: expected two runs, A and B, got {len(args.runs)} (several instances "
+                          f"of one recipe: --instances)")
+    args.a, args.b = args.runs
     cr.check_same_streams(args.a, args.b)
     a, b = cr.read_verdicts(args.a), cr.read_verdicts(args.b)
     pairs = None
@@ -43,4 +60,28 @@ def run(args: argparse.Namespace) -> int:
         with JsonlWriter(out / "compare.jsonl", mode="w") as w:
             for r in rows:
                 w.write(r, a=str(args.a), b=str(args.b))
+    return 0
+
+
+def _instances(args: argparse.Namespace) -> int:
+    from arms_jax.plumbing.errors import ConfigError
+    from arms_jax.plumbing.metrics_log import JsonlWriter
+    from arms_jax.plumbing.rundir import atomic_write_text
+    from eval import compare_runs as cr
+    from eval import instances
+    if args.row_b:
+        raise ConfigError("--row-b: not used with --instances (every instance is read for the same rows)")
+    for other in args.runs[1:]:
+        cr.check_same_streams(args.runs[0], other)
+    recs = instances.spread([cr.read_verdicts(r) for r in args.runs], args.row, args.against)
+    labels = [str(i + 1) for i in range(len(args.runs))]
+    text = "".join(f"{lab}: {r}\n" for lab, r in zip(labels, args.runs)) + "\n" + instances.markdown(recs, labels)
+    print(text, end="")
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out / "instances.md", "# arms compare --instances\n\n" + text)
+        with JsonlWriter(out / "instances.jsonl", mode="w") as w:
+            for r in recs:
+                w.write(r, runs=[str(x) for x in args.runs])
     return 0
