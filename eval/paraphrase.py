@@ -8,8 +8,13 @@ each guard text and each of the 17 classes the label is whether the class satisf
 held-out texts is then its reading of the language, nothing else. The token embeddings are
 learned with the head (in the policy they are the backbone's, shared).
 
-    python -m eval.paraphrase [--gate-text mean,match] [--preset compact] [--steps 3000] [--lr 1e-3]
-        [--schedule constant] [--out DIR]
+    python -m eval.paraphrase [--gate-text mean,match,match_max] [--preset compact] [--steps 3000] [--lr 1e-3]
+        [--schedule constant] [--background K] [--out DIR]
+
+With `--background K`, K more learned tokens are in view beside every class (what the streams
+always show), and each guard is also scored with only them in view, where it must be off: the
+scene before the guard's object appears, where the closed-loop "match" gate lit early
+(docs/RESULTS.md, "The match gate in closed loop").
 
 writes `paraphrase.md` (one row per gate_text and split) and `paraphrase.jsonl`. Scores per
 (guard, class) pair: accuracy, recall (matching classes the gate turns on for), false-positive
@@ -77,9 +82,14 @@ def scores(logits: np.ndarray, label: np.ndarray, names: Sequence[str] | None = 
 
 
 def train_gate(model_cfg, steps: int, batch: int, lr: float, seed: int, train_set: dict, progress: bool = True,
-               schedule: str = "constant"):
+               schedule: str = "constant", background: int = 0):
     """Train the gate head + token embeddings + per-class visual tokens on `train_set` with the
-    project's AdamW (warmup, then `schedule`: "constant", "warmup_cosine" or "linear"); returns (params, logits_fn(params, ids, mask) -> [n, C])."""
+    project's AdamW (warmup, then `schedule`: "constant", "warmup_cosine" or "linear"); returns
+    (params, logits_fn(params, ids, mask) -> [n, C], or [n, C + 1] with `background`).
+
+    background K > 0: K more learned tokens are in view with every class (what the streams always
+    show: receptacles, table, arms), and a last column scores the guard with those alone in view (the
+    scene before its object appears; label off)."""
     import jax
     import jax.numpy as jnp
 
@@ -93,17 +103,24 @@ def train_gate(model_cfg, steps: int, batch: int, lr: float, seed: int, train_se
     params = {"embed": jax.random.normal(k[0], (model_cfg.vocab_size, model_cfg.width)) * 0.02,
               "classes": jax.random.normal(k[1], (num_classes, model_cfg.width)) * 0.02,
               "gate": heads.gate_init(k[2], model_cfg)}
-    one = jnp.ones((1,), bool)
+    if background:
+        params["background"] = jax.random.normal(jax.random.fold_in(k[1], 1), (background, model_cfg.width)) * 0.02
+    seen = jnp.ones((1 + background,), bool)
 
     def logits(p, ids, mask):
         def per_guard(i, m):
             emb = p["embed"][i][None]
-            # each class alone in view: one visual token
-            return jax.vmap(lambda c: heads.gate_logits(p["gate"], model_cfg, c[None], one, emb, m[None],
-                                                        i[None])[0])(p["classes"])
+
+            def gate(c, c_mask):   # the class token c (masked out: nothing but the background) in view
+                vis = jnp.concatenate([c[None], p["background"]]) if background else c[None]
+                return heads.gate_logits(p["gate"], model_cfg, vis, seen.at[0].set(c_mask), emb, m[None], i[None])[0]
+            out = jax.vmap(lambda c: gate(c, True))(p["classes"])
+            return jnp.concatenate([out, gate(p["classes"][0], False)[None]]) if background else out
         return jax.vmap(per_guard)(ids, mask)
 
     def loss(p, ids, mask, lab):
+        if background:                                 # with only the background in view, every guard is off
+            lab = jnp.concatenate([lab, jnp.zeros(lab.shape[:1] + (1,), lab.dtype)], axis=1)
         return heads.sigmoid_xent(logits(p, ids, mask), lab).mean()
 
     tcfg = TrainConfig(steps=steps, batch_size=batch, lr=lr, warmup_steps=min(100, steps // 10),
@@ -131,8 +148,9 @@ def train_gate(model_cfg, steps: int, batch: int, lr: float, seed: int, train_se
 
 def run(gate_texts: Sequence[str], preset: str = "compact", steps: int = 3000, batch: int = 64, lr: float = 1e-3,
         seed: int = 0, n_train: int = 4096, n_eval: int = 1024, progress: bool = True,
-        schedule: str = "constant") -> list[dict]:
-    """One row per (gate_text, split[, group]): `scores` plus identifying fields."""
+        schedule: str = "constant", background: int = 0) -> list[dict]:
+    """One row per (gate_text, split[, group]): `scores` plus identifying fields; with `background`,
+    "empty_on": the percent of guards lit with only the background in view (None without)."""
     from models.config import PRESETS
     from sim_mjx import objects
 
@@ -141,19 +159,23 @@ def run(gate_texts: Sequence[str], preset: str = "compact", steps: int = 3000, b
     rows = []
     for gt in gate_texts:
         cfg = dataclasses.replace(PRESETS[preset], gate_text=gt, dtype="float32")
-        params, logits = train_gate(cfg, steps, batch, lr, seed, train_set, progress, schedule)
+        params, logits = train_gate(cfg, steps, batch, lr, seed, train_set, progress, schedule, background)
         base = {"gate_text": gt, "preset": preset, "steps": steps, "batch": batch, "lr": lr, "schedule": schedule,
-                "seed": seed}
+                "seed": seed, "background": background}
+        C = len(objects.CLASS_NAMES)
+
+        def scored(lg, lab):
+            empty = 100 * float((lg[:, C] > 0).mean()) if background else None
+            return {**scores(lg[:, :C], lab, objects.CLASS_NAMES), "empty_on": empty}
         for split, d in evals.items():
             lg = np.asarray(logits(params, d["ids"], d["mask"]))
-            rows.append({**base, "split": split, "group": "all", **scores(lg, d["label"], objects.CLASS_NAMES)})
+            rows.append({**base, "split": split, "group": "all", **scored(lg, d["label"])})
             if split == "heldout":
                 for col in ("paraphrase", "urgency", "by_class", "target"):
                     for v in np.unique(d[col]):
                         sel = d[col] == v
                         name = f"{col} {int(v)}" if col != "target" else f"target {v}"
-                        rows.append({**base, "split": split, "group": name,
-                                     **scores(lg[sel], d["label"][sel], objects.CLASS_NAMES)})
+                        rows.append({**base, "split": split, "group": name, **scored(lg[sel], d["label"][sel])})
     return rows
 
 
@@ -178,11 +200,13 @@ def target_table(rows: Sequence[dict]) -> str:
 
 def table(rows: Sequence[dict]) -> str:
     from eval.report import fmt
-    lines = ["| gate_text | split | group | guards | accuracy | recall | false positives | exact | BCE |",
-             "|---|---|---|---:|---:|---:|---:|---:|---:|"]
+    lines = ["| gate_text | background | split | group | guards | accuracy | recall | false positives | exact | BCE "
+             "| on with only the background |",
+             "|---|---:|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     for r in (r for r in rows if not r["group"].startswith("target ")):
-        lines.append(f"| {r['gate_text']} | {r['split']} | {r['group']} | {r['n']} | {fmt(r['accuracy'])} | "
-                     f"{fmt(r['recall'])} | {fmt(r['fpr'])} | {fmt(r['exact'])} | {r['bce']:.3f} |")
+        lines.append(f"| {r['gate_text']} | {r.get('background', 0)} | {r['split']} | {r['group']} | {r['n']} | "
+                     f"{fmt(r['accuracy'])} | {fmt(r['recall'])} | {fmt(r['fpr'])} | {fmt(r['exact'])} | "
+                     f"{r['bce']:.3f} | {fmt(r.get('empty_on'))} |")
     return "\n".join(lines) + "\n"
 
 
@@ -201,6 +225,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--schedule", default="constant", choices=("constant", "warmup_cosine", "linear"))
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--background", type=int, default=0, metavar="K",
+                   help="K learned tokens always in view beside each class, and a score with only them in view "
+                        "(the scene before a guard's object appears; every guard off)")
     p.add_argument("--out", default="bench_results/paraphrase")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
@@ -210,13 +237,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ConfigError(f"--preset: expected one of {', '.join(PRESETS)}, got {a.preset!r}")
         for t in texts:
             check_section(dataclasses.replace(PRESETS[a.preset], gate_text=t), "--gate-text (model)")
-        if not texts or a.steps < 1 or a.batch < 1:
-            raise ConfigError(f"--gate-text / --steps / --batch: expected a value and ints >= 1, got "
-                              f"{a.gate_text!r} / {a.steps} / {a.batch}")
+        if not texts or a.steps < 1 or a.batch < 1 or a.background < 0:
+            raise ConfigError(f"--gate-text / --steps / --batch / --background: expected a value, ints >= 1 and "
+                              f"an int >= 0, got {a.gate_text!r} / {a.steps} / {a.batch} / {a.background}")
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    rows = run(texts, a.preset, a.steps, a.batch, a.lr, a.seed, progress=not a.no_progress, schedule=a.schedule)
+    rows = run(texts, a.preset, a.steps, a.batch, a.lr, a.seed, progress=not a.no_progress, schedule=a.schedule,
+               background=a.background)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     md = table(rows) + "\nHeld-out guards by the class or category they name:\n\n" + target_table(rows)

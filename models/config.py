@@ -48,8 +48,10 @@ class ModelConfig:
     head_heads: int = ranged(2, lo=1)
     # How the trigger gate reads a guard's text (models.heads.gate_logits): "mean" = the mean token
     # embedding as one query over the visual tokens; "match" = each word, read from its own bytes
-    # alone, against each visual token (best cosine), which carries over to unseen paraphrases.
-    gate_text: str = one_of("mean", ("mean", "match"))
+    # alone, against each visual token (soft maximum of the cosines), which carries over to unseen
+    # paraphrases; "match_max" = the same with the hard maximum's value (the soft one's gradient), which
+    # the number of (byte, token) pairs cannot raise.
+    gate_text: str = one_of("mean", ("mean", "match", "match_max"))
     # Compute.
     dtype: str = one_of("float32", ("float32", "bfloat16", "float64"))  # float64: checks under jax.enable_x64
     remat: bool = False

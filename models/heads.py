@@ -73,6 +73,7 @@ def _text(p: L.Params, embeds: jax.Array, mask: jax.Array) -> jax.Array:
 WORD_SEPARATORS = " ,.:;!?"
 WORD_WINDOW = 9      # bytes a word feature sees: most object names whole ("tennis" is 6, "cucumber" 8)
 MATCH_TEMPERATURE = 0.1   # of the soft maximum over (word byte, visual token) cosines
+MATCH_GATES = ("match", "match_max")   # the gate_text values that read a guard word by word
 _MASKED_PAIR = -1e4       # a masked pair's cosine / temperature: no weight in the soft maximum
 _SEP_IDS = tuple(tok.BYTE_OFFSET + ord(c) for c in WORD_SEPARATORS)
 
@@ -123,7 +124,7 @@ def _unit(x: jax.Array) -> jax.Array:
 def gate_init(key: jax.Array, cfg: ModelConfig) -> L.Params:
     k1, k2, k3 = jax.random.split(key, 3)
     hw = cfg.head_width
-    if cfg.gate_text == "match":
+    if cfg.gate_text in MATCH_GATES:
         # a cosine in [-1, 1] scaled by 10 and shifted by -5: the gate starts mostly off
         return {"words": _words_init(k1, cfg.width, hw), "vis_norm": L.layernorm_init(cfg.width),
                 "vis": L.dense_init(k2, cfg.width, hw), "log_scale": jnp.full((), jnp.log(10.0)),
@@ -145,21 +146,27 @@ def gate_logits(p: L.Params, cfg: ModelConfig, vis_tokens: jax.Array, vis_mask: 
     gate_text "mean": the guard text's mean token embedding, through an MLP, is the query that
     attends over the visual tokens. "match": every word of the guard (`word_features`) is compared
     with every visual token (cosine); the logit is their soft maximum (log-sum-exp at
-    MATCH_TEMPERATURE), scaled and shifted.
+    MATCH_TEMPERATURE), scaled and shifted. "match_max": the same with the hard maximum's value in the
+    forward pass and the soft maximum's gradient (straight through), so the logit does not grow with
+    the number of (byte, token) pairs, i.e. with the guard's length and the visual tokens' count.
     """
-    if cfg.gate_text == "match":
+    if cfg.gate_text in MATCH_GATES:
         if guard_ids is None:
-            raise ValueError("guard_ids: model.gate_text 'match' reads the guards' words, got None")
+            raise ValueError(f"guard_ids: model.gate_text {cfg.gate_text!r} reads the guards' words, got None")
         seg, in_word = word_segments(guard_ids, guard_mask)
         words = _unit(jax.vmap(lambda e, s, w: word_features(p["words"], e, s, w))(guard_embeds, seg, in_word))
         vis = _unit(L.dense(p["vis"], L.layernorm(p["vis_norm"], vis_tokens)))
         sim = jnp.einsum("glh,vh->glv", words, vis)
         ok = in_word[:, :, None] & vis_mask[None, None, :]
         # a soft maximum: every (word byte, visual token) pair gets gradient, so a class whose name is
-        # not its best match yet can still learn it (a hard max trains only the current best pair)
-        # (padding and separators drop out: exp(-1e4) is 0, so the logit does not depend on the text's length)
-        s = jnp.where(ok, sim / MATCH_TEMPERATURE, _MASKED_PAIR)
-        best = MATCH_TEMPERATURE * jax.nn.logsumexp(s.reshape(s.shape[0], -1), axis=-1)
+        # not its best match yet can still learn it (a hard max trains only the current best pair).
+        # Padding and separators drop out (exp(-1e4) is 0), but the count of valid pairs does not: N
+        # pairs at one cosine c give c + T ln N, so a long guard before many visual tokens reads higher.
+        s = jnp.where(ok, sim / MATCH_TEMPERATURE, _MASKED_PAIR).reshape(sim.shape[0], -1)
+        best = MATCH_TEMPERATURE * jax.nn.logsumexp(s, axis=-1)
+        if cfg.gate_text == "match_max":
+            # the hard maximum's value with the soft maximum's gradient: the count cannot raise it
+            best = best + jax.lax.stop_gradient(MATCH_TEMPERATURE * jnp.max(s, axis=-1) - best)
         return best * jnp.exp(p["log_scale"]) + p["bias"]
     query = _text(p["text"], guard_embeds, guard_mask)  # [G, hw]
     h = _xattn(p["xattn"], cfg.head_heads, query, vis_tokens, vis_mask)

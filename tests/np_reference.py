@@ -227,9 +227,9 @@ def word_features(p, embeds, ids, mask, window, separators, byte_offset):
 
 
 def gate_logits_match(p, vis, vis_mask, guard_embeds, guard_ids, guard_mask, window, separators, byte_offset,
-                      temperature, masked=-1e4):
+                      temperature, masked=-1e4, hard=False):
     """heads.gate_logits with gate_text "match": the soft maximum of the cosines of a guard word and a
-    visual token."""
+    visual token; hard: "match_max", their maximum."""
     unit = lambda x: x / np.sqrt((x * x).sum(-1, keepdims=True) + 1e-6)  # noqa: E731
     v = unit(dense(p["vis"], layernorm(p["vis_norm"], vis)))[vis_mask]
     out = []
@@ -237,9 +237,9 @@ def gate_logits_match(p, vis, vis_mask, guard_embeds, guard_ids, guard_mask, win
         f, in_word = word_features(p["words"], e, i, m, window, separators, byte_offset)
         z = (unit(f)[in_word] @ v.T).ravel() / temperature
         if z.size:
-            best = temperature * (z.max() + np.log(np.exp(z - z.max()).sum()))
+            best = temperature * (z.max() + (0.0 if hard else np.log(np.exp(z - z.max()).sum())))
         else:                                       # nothing to match: every pair at the masked value
-            best = temperature * (masked + np.log(len(f) * len(vis)))
+            best = temperature * (masked + (0.0 if hard else np.log(len(f) * len(vis))))
         out.append(best * np.exp(p["log_scale"]) + p["bias"])
     return np.array(out)
 

@@ -208,6 +208,36 @@ def test_match_gate_matches_numpy_and_reads_each_word_alone(inputs):
         heads.gate_logits(p["gate"], cfg, vis, vm, M.embed_tokens(p, cfg, ids), mask)
 
 
+def test_match_max_gate_is_the_hard_maximum_with_the_soft_gradient(inputs):
+    """gate_text "match_max": forward = the hard maximum of the cosines (float64 reference), so more
+    pairs below the best one leave it unchanged where "match" (soft) rises with their count; backward =
+    the soft maximum's gradient, so every pair still learns."""
+    soft_cfg, cfg = (dataclasses.replace(CFG, gate_text=g) for g in ("match", "match_max"))
+    p = randomise(param_shapes(cfg))
+    vis, vm = M.encode_images(p, cfg, inputs["images"], jnp.array([True, False]))
+    texts = ["if you see an apple, stow it", "any fruit that turns up goes in the bin whenever you can", "ok"]
+    ids, mask = (jnp.asarray(a) for a in tokenizer.encode_batch(texts, 64))
+    got = M.gate_logits(p, cfg, vis, vm, ids, mask)
+    want = R.gate_logits_match(R.to_np(p["gate"]), np.asarray(vis, np.float64), np.asarray(vm),
+                               np.asarray(M.embed_tokens(p, cfg, ids), np.float64), np.asarray(ids),
+                               np.asarray(mask), heads.WORD_WINDOW, heads.WORD_SEPARATORS,
+                               tokenizer.BYTE_OFFSET, heads.MATCH_TEMPERATURE, hard=True)
+    assert rel_err(got, want) < 1e-5
+    # the visual tokens twice over: the same best pairs, twice the count
+    vis2, vm2 = jnp.concatenate([vis, vis]), jnp.concatenate([vm, vm])
+    np.testing.assert_allclose(np.asarray(M.gate_logits(p, cfg, vis2, vm2, ids, mask)), np.asarray(got), rtol=1e-5)
+    soft = np.asarray(M.gate_logits(p, soft_cfg, vis, vm, ids, mask))
+    soft2 = np.asarray(M.gate_logits(p, soft_cfg, vis2, vm2, ids, mask))
+    scale = float(jnp.exp(p["gate"]["log_scale"]))
+    np.testing.assert_allclose(soft2 - soft, scale * heads.MATCH_TEMPERATURE * np.log(2.0), rtol=1e-4)
+    grads = [jax.grad(lambda q, c=c: M.gate_logits({**p, "gate": q}, c, vis, vm, ids, mask).sum())(p["gate"])
+             for c in (soft_cfg, cfg)]
+    for k in ("words", "vis", "vis_norm"):          # upstream of the maximum (log_scale multiplies its value)
+        for a, b in zip(jax.tree.leaves(grads[0][k]), jax.tree.leaves(grads[1][k])):
+            np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-7)
+    assert float(jnp.abs(jax.tree.leaves(grads[1]["words"])[0]).sum()) > 0
+
+
 def test_state_and_retrieval_heads(params, inputs):
     vis, vm = M.encode_images(params, CFG, inputs["images"], inputs["cam_mask"])
     s0 = M.state_logits(params, CFG, vis, vm, jnp.zeros(CFG.action_dim))

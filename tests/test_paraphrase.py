@@ -41,4 +41,23 @@ def test_scores_against_known_answers():
 
 def test_bad_gate_text_is_a_clear_error(capsys):
     assert P.main(["--gate-text", "bag", "--steps", "1"]) == 2
-    assert "gate_text: expected one of 'mean', 'match', got 'bag'" in capsys.readouterr().err
+    assert "gate_text: expected one of 'mean', 'match', 'match_max', got 'bag'" in capsys.readouterr().err
+
+
+def test_background_adds_a_scene_with_nothing_to_see():
+    """--background K: K learned tokens beside every class, and a last column with only them in view,
+    which no class token can reach."""
+    import dataclasses
+
+    import jax
+    from models.config import PRESETS
+    cfg = dataclasses.replace(PRESETS["tiny"], gate_text="match_max", dtype="float32")
+    d = P.guard_texts("train", 6, seed=1)
+    params, logits = P.train_gate(cfg, 2, 4, 1e-3, 0, d, progress=False, background=3)
+    assert params["background"].shape == (3, cfg.width)
+    lg = np.asarray(logits(params, d["ids"], d["mask"]))
+    assert lg.shape == (6, len(objects.CLASS_NAMES) + 1)
+    other = {**params, "classes": jax.random.normal(jax.random.key(5), params["classes"].shape)}
+    lg2 = np.asarray(logits(other, d["ids"], d["mask"]))
+    np.testing.assert_allclose(lg2[:, -1], lg[:, -1], rtol=1e-6)          # nothing of a class is in view
+    assert not np.allclose(lg2[:, :-1], lg[:, :-1])
