@@ -372,7 +372,8 @@ def train(cfg: config_lib.RunConfig, data_dir: Optional[str | Path], run_dir: st
     # variants of one seed share it).
     one = lambda st, seed=init_seed(cfg): step_lib.init_state(  # noqa: E731
         B.init_params(tables, jax.random.PRNGKey(seed), st), opt)
-    fresh = (lambda st: step_lib.stack_states([one(st, init_seed(m.cfg)) for m in models])) if multi else one  # noqa: E731
+    fresh = ((lambda st: step_lib.stack_states([one(st, init_seed(m.cfg)) for m in models]))  # noqa: E731
+             if multi else one)
     unit = normalize.NormStats(*(np.full(14, v, np.float32) for v in (0.0, 1.0, -1.0, 1.0)))
     shape = jax.eval_shape(fresh, unit)
     shardings = step_lib.state_shardings(shape, mesh)

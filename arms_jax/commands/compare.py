@@ -24,13 +24,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="a row of A to compare (repeatable; default: every row both runs have)")
     p.add_argument("--row-b", action="append", default=None, metavar="ROW",
                    help="the row of B to set against each --row (default: the same name)")
-    p.add_argument("--out", default=None, help="also write compare.md and compare.jsonl here")
+    p.add_argument("--out", default=None,
+                   help="also write compare.md and compare.jsonl here (instances.md and .jsonl with --instances)")
 
 
 def run(args: argparse.Namespace) -> int:
     from arms_jax.plumbing.errors import ConfigError
-    from arms_jax.plumbing.metrics_log import JsonlWriter
-    from arms_jax.plumbing.rundir import atomic_write_text
     from eval import compare_runs as cr
     if args.instances:
         return _instances(args)
@@ -52,21 +51,26 @@ def run(args: argparse.Namespace) -> int:
         pairs = list(zip(args.row, rb))
     rows = cr.compare_runs(a, b, pairs)
     text = f"A: {args.a}\nB: {args.b}\n\n" + cr.markdown(rows)
+    return _emit(args.out, "compare", "arms compare", text, rows, a=str(args.a), b=str(args.b))
+
+
+def _emit(out_dir, stem: str, title: str, text: str, recs, **extra) -> int:
+    """Print the table; with --out also write STEM.md (atomic) and STEM.jsonl (one record each, + extra)."""
+    from arms_jax.plumbing.metrics_log import JsonlWriter
+    from arms_jax.plumbing.rundir import atomic_write_text
     print(text, end="")
-    if args.out:
-        out = Path(args.out)
+    if out_dir:
+        out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(out / "compare.md", "# arms compare\n\n" + text)
-        with JsonlWriter(out / "compare.jsonl", mode="w") as w:
-            for r in rows:
-                w.write(r, a=str(args.a), b=str(args.b))
+        atomic_write_text(out / f"{stem}.md", f"# {title}\n\n" + text)
+        with JsonlWriter(out / f"{stem}.jsonl", mode="w") as w:
+            for r in recs:
+                w.write(r, **extra)
     return 0
 
 
 def _instances(args: argparse.Namespace) -> int:
     from arms_jax.plumbing.errors import ConfigError
-    from arms_jax.plumbing.metrics_log import JsonlWriter
-    from arms_jax.plumbing.rundir import atomic_write_text
     from eval import compare_runs as cr
     from eval import instances
     if args.row_b:
@@ -76,12 +80,4 @@ def _instances(args: argparse.Namespace) -> int:
     recs = instances.spread([cr.read_verdicts(r) for r in args.runs], args.row, args.against)
     labels = [str(i + 1) for i in range(len(args.runs))]
     text = "".join(f"{lab}: {r}\n" for lab, r in zip(labels, args.runs)) + "\n" + instances.markdown(recs, labels)
-    print(text, end="")
-    if args.out:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(out / "instances.md", "# arms compare --instances\n\n" + text)
-        with JsonlWriter(out / "instances.jsonl", mode="w") as w:
-            for r in recs:
-                w.write(r, runs=[str(x) for x in args.runs])
-    return 0
+    return _emit(args.out, "instances", "arms compare --instances", text, recs, runs=[str(x) for x in args.runs])
