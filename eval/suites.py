@@ -78,7 +78,10 @@ def _run_config(ckpt: Optional[str], cli_cfg=None):
     p = Path(ckpt)
     cfg_file = p / "config.json" if (p / "config.json").exists() else p.parent / "config.json"
     if not cfg_file.exists():
-        raise CheckpointError(f"{ckpt}: expected a training run directory with config.json, found none")
+        seeds = sorted(d.name for d in p.glob("seed*") if d.is_dir()) if p.is_dir() else []
+        hint = (f" (a run of `arms train --seeds`: evaluate one instance at a time, e.g. --ckpt {p / seeds[0]}; "
+                f"instances: {', '.join(seeds)})" if seeds else "")
+        raise CheckpointError(f"{ckpt}: expected a training run directory with config.json, found none{hint}")
     cfg = config_lib.load(cfg_file)
     return cfg if cli_cfg is None else dataclasses.replace(cfg, eval=cli_cfg.eval)
 

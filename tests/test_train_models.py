@@ -209,3 +209,6 @@ def test_cli_seeds_with_rows_nest_one_rows_run_per_instance(data, tmp_path):
         assert cfg["train"]["init_seed"] == s
     assert arms_main(["train", "--preset", "tiny", "--data", str(data), "--out", str(tmp_path / "z"),
                       "--seeds", "1,x", *over]) == 1
+    from eval.suites import _run_config
+    with pytest.raises(CheckpointError, match=r"arms train --seeds.*seed1/?; instances: seed1, seed2"):
+        _run_config(str(out))                         # the root of the instances is not a run itself
