@@ -256,15 +256,21 @@ def seed_dir(seed: int) -> str:
     return f"seed{seed}"
 
 
+def check_seeds(seeds: Sequence[int]) -> list[int]:
+    """`seeds` as ints, refused unless they are distinct and >= 0 (`train(..., seeds=...)`, --seeds)."""
+    seeds = [int(x) for x in seeds]
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise ConfigError(f"--seeds: expected distinct seeds >= 0, got {seeds}")
+    return seeds
+
+
 def _models_of(cfg: config_lib.RunConfig, run_dir: Path, variants: Optional[Mapping[str, Any]],
                seeds: Optional[Sequence[int]] = None) -> list[_Model]:
     """The models a run trains: `cfg` into run_dir, or one per variant into run_dir/<name>, each of
     them once per init seed into run_dir/seed<s>[/<name>]; variants must differ only in the switched
     policy fields (they share one compiled step)."""
     if seeds is not None:
-        seeds = [int(s) for s in seeds]
-        if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
-            raise ConfigError(f"--seeds: expected distinct seeds >= 0, got {seeds}")
+        seeds = check_seeds(seeds)
     if variants is None and seeds is None:
         return [_Model("", cfg, run_dir)]
     if variants is not None and not variants:
@@ -372,8 +378,11 @@ def train(cfg: config_lib.RunConfig, data_dir: Optional[str | Path], run_dir: st
     # variants of one seed share it).
     one = lambda st, seed=init_seed(cfg): step_lib.init_state(  # noqa: E731
         B.init_params(tables, jax.random.PRNGKey(seed), st), opt)
-    fresh = ((lambda st: step_lib.stack_states([one(st, init_seed(m.cfg)) for m in models]))  # noqa: E731
-             if multi else one)
+
+    def fresh_models(st):   # one initialisation per distinct seed, shared by that seed's variants
+        inits = {s: one(st, s) for s in dict.fromkeys(init_seed(m.cfg) for m in models)}
+        return step_lib.stack_states([inits[init_seed(m.cfg)] for m in models])
+    fresh = fresh_models if multi else one
     unit = normalize.NormStats(*(np.full(14, v, np.float32) for v in (0.0, 1.0, -1.0, 1.0)))
     shape = jax.eval_shape(fresh, unit)
     shardings = step_lib.state_shardings(shape, mesh)

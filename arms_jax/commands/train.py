@@ -81,15 +81,14 @@ def make_source(cfg, source: str, data: str | None, run_dir: str, progress):
 
 
 def parse_seeds(text: str) -> list[int]:
-    """--seeds "0,1,2" -> [0, 1, 2] (distinct integers >= 0)."""
+    """--seeds "0,1,2" -> [0, 1, 2] (distinct integers >= 0: train.loop.check_seeds)."""
     from arms_jax.plumbing.errors import ConfigError
+    from train import loop
     try:
         seeds = [int(x) for x in text.split(",") if x.strip()]
     except ValueError:
         raise ConfigError(f"--seeds: expected comma-separated integers, got {text!r}") from None
-    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
-        raise ConfigError(f"--seeds: expected distinct integers >= 0, got {text!r}")
-    return seeds
+    return loop.check_seeds(seeds)
 
 
 def run(args: argparse.Namespace) -> int:
