@@ -35,6 +35,9 @@ class EvalConfig:
     pauc_omegas: tuple[float, ...] = (0.0, 0.5, 1.0)
     pauc_headline_omega: float = ranged(0.5, lo=0.0, hi=1.0)
     pauc_reply_at: str = one_of("grasp", ("grasp", "complete"))
+    # A suite's later rollout groups (the Oracle's) compile on a host thread while the first runs
+    # (on a CPU, compiling and rolling out share the same cores). Off until timed on a card.
+    compile_ahead: bool = False
 
     def validate(self) -> None:
         if not self.pauc_omegas or any(not 0.0 <= w <= 1.0 for w in self.pauc_omegas):

@@ -310,12 +310,8 @@ class Run(NamedTuple):
     seconds: float
 
 
-def rollout(env, agent: Agent, programs, keys: jax.Array, ticks: int, chunk: int = 50, split: str = "heldout",
-            desc: str = "", params=None, blocks: int = 1) -> Run:
-    """Run `agent` on a batch of B programs (keys [B, 2]) for `ticks` ticks from reset (chunks of
-    `chunk` ticks). params: the batch's params (`batch_params`: per-env keys [B, ...]); default
-    `agent.params` with its per-env keys broadcast to every env. blocks: M > 1 when the batch is M
-    equal blocks of envs whose shared params are stacked [M, ...] (`batch_params(..., blocks=)`)."""
+def _rollout_setup(env, agent: Agent, programs, ticks: int, chunk: int, split: str, params, blocks: int):
+    """What `rollout` runs with: (chunk, host programs, params, extra, start, run)."""
     require(ticks >= 1, "stream.ticks", "an int >= 1", ticks, ConfigError)
     chunk = _chunk_length(ticks, chunk)
     host_programs = jax.tree.map(np.asarray, programs)
@@ -325,6 +321,17 @@ def rollout(env, agent: Agent, programs, keys: jax.Array, ticks: int, chunk: int
     extra = agent.host_extra(host_programs, split) if agent.host_extra is not None else jnp.zeros((B,))
     require(B % blocks == 0, "rollout batch", f"a multiple of its {blocks} model blocks", B, ConfigError)
     start, run = _runner(env, agent, chunk, blocks)
+    return chunk, host_programs, params, extra, start, run
+
+
+def rollout(env, agent: Agent, programs, keys: jax.Array, ticks: int, chunk: int = 50, split: str = "heldout",
+            desc: str = "", params=None, blocks: int = 1) -> Run:
+    """Run `agent` on a batch of B programs (keys [B, 2]) for `ticks` ticks from reset (chunks of
+    `chunk` ticks). params: the batch's params (`batch_params`: per-env keys [B, ...]); default
+    `agent.params` with its per-env keys broadcast to every env. blocks: M > 1 when the batch is M
+    equal blocks of envs whose shared params are stacked [M, ...] (`batch_params(..., blocks=)`)."""
+    chunk, host_programs, params, extra, start, run = _rollout_setup(env, agent, programs, ticks, chunk, split,
+                                                                     params, blocks)
     t0 = time.perf_counter()
     states, astates = start(params, keys, extra)
     outs = []
@@ -344,6 +351,22 @@ def rollout(env, agent: Agent, programs, keys: jax.Array, ticks: int, chunk: int
     rec = {k: np.concatenate([o[1][k] for o in outs], 0).swapaxes(0, 1) for k in outs[0][1]}
     final = jax.tree.map(np.asarray, astates)
     return Run(facts=f, records=rec, final=final, programs=host_programs, seconds=time.perf_counter() - t0)
+
+
+def compile_rollout(env, agent: Agent, programs, keys: jax.Array, ticks: int, chunk: int = 50,
+                    split: str = "heldout", params=None, blocks: int = 1) -> int:
+    """Compile, without running it, what `rollout` with the same arguments runs: its reset, its
+    chunk of ticks and (when `ticks` is no multiple of the chunk) its tail. The reset runs once, for
+    the states the chunk is compiled against; nothing else executes. A later `rollout` call with
+    these shapes reuses the executables (jit's own cache), so a caller can compile one rollout on a
+    host thread while the device runs another. Returns the number of tick programs compiled."""
+    chunk, _, params, extra, start, run = _rollout_setup(env, agent, programs, ticks, chunk, split, params, blocks)
+    states, astates = start(params, keys, extra)
+    run.lower(params, states, astates, programs, extra).compile()
+    if ticks % chunk:
+        _, run_tail = _runner(env, agent, ticks % chunk, blocks)
+        run_tail.lower(params, states, astates, programs, extra).compile()
+    return 1 + bool(ticks % chunk)
 
 
 def _one(tree, i: int):
@@ -423,15 +446,8 @@ def evaluate_rows(env, agents: Sequence[Agent], comp: streams.Composer, cfg: Eva
     "rollout_rows" (R), "rollout_agents" (indices of the agents in its rollout), "model_blocks",
     "records" [E, T, ...] and "programs" [E] (its own, when keep_runs)}.
     """
-    comp.check()
-    require(len(agents) >= 1, "evaluate_rows agents", "at least one Agent", len(agents), ConfigError)
+    models, model_blocks = _check_rows(agents, comp, model_blocks)
     a0 = agents[0]
-    odd = [a.name for a in agents[1:] if not same_functions(a0, a)]
-    require(not odd, "evaluate_rows agents", f"agents sharing {a0.name}'s program (same_functions)", odd,
-            ConfigError)
-    models = model_index(agents)
-    if model_blocks is None:
-        model_blocks = jax.default_backend() != "cpu"
     if len(set(models)) > 1 and not model_blocks:    # one rollout per model, its rows together
         out_logs: list = [None] * len(agents)
         out_stats: list = [None] * len(agents)
@@ -446,10 +462,7 @@ def evaluate_rows(env, agents: Sequence[Agent], comp: streams.Composer, cfg: Eva
                 out_logs[i], out_stats[i] = a, dict(b, rollout_agents=ids)
         return out_logs, out_stats
     R = len(agents)
-    skip = [set()] * R if skip is None else [set(x) for x in skip]
-    require(len(skip) == R, "evaluate_rows skip", f"one set per agent ({R})", len(skip), ConfigError)
-    plan = [(r, f, i) for f, i in episode_plan(cfg, families, episodes, first) for r in range(R)
-            if (streams.FAMILIES[f], i) not in skip[r]]
+    plan = _rows_plan(R, cfg, families, episodes, first, skip)
     # rows on different shared params (their own weights) run as model blocks: one block per row
     blocked = len(set(models)) > 1
     rxy = spec_lib.receptacle_xy(env.scene)
@@ -458,13 +471,11 @@ def evaluate_rows(env, agents: Sequence[Agent], comp: streams.Composer, cfg: Eva
     name = a0.name if R == 1 else f"{a0.name} +{R - 1} rows"
     done_n = 0
     for part, real in plan_batches(plan, R, batch, blocked):
-        rows_p, fams_p, idx_p = [p[0] for p in part], [p[1] for p in part], [p[2] for p in part]
-        programs, keys = compose_episodes(comp, cfg.seed, fams_p, idx_p)
+        rows_p, idx_p = [p[0] for p in part], [p[2] for p in part]
+        programs, keys, params = _batch_inputs(agents, comp, cfg, part, blocked)
         done_n += int(sum(real))
         run = rollout(env, a0, programs, keys, ticks, chunk=chunk, split=cfg.split,
-                      desc=f"{name} {done_n}/{len(plan)}",
-                      params=batch_params(agents, rows_p, blocks=list(range(R)) if blocked else None),
-                      blocks=R if blocked else 1)
+                      desc=f"{name} {done_n}/{len(plan)}", params=params, blocks=R if blocked else 1)
         sel = np.flatnonzero(real)
         if len(sel) < len(part):              # padding envs (one compiled batch size): dropped
             run = Run(*(jax.tree.map(lambda x: np.asarray(x)[sel], v) if k != "seconds" else v
@@ -499,6 +510,56 @@ def evaluate_rows(env, agents: Sequence[Agent], comp: streams.Composer, cfg: Eva
             st["programs"] = jax.tree.map(lambda x: x[sel], all_programs)
         stats.append(st)
     return logs, stats
+
+
+def _check_rows(agents: Sequence[Agent], comp: streams.Composer, model_blocks: Optional[bool]):
+    """(model index per agent, model_blocks resolved) of an `evaluate_rows` group, checked."""
+    comp.check()
+    require(len(agents) >= 1, "evaluate_rows agents", "at least one Agent", len(agents), ConfigError)
+    odd = [a.name for a in agents[1:] if not same_functions(agents[0], a)]
+    require(not odd, "evaluate_rows agents", f"agents sharing {agents[0].name}'s program (same_functions)", odd,
+            ConfigError)
+    return model_index(agents), (jax.default_backend() != "cpu") if model_blocks is None else model_blocks
+
+
+def _rows_plan(R: int, cfg: EvalConfig, families: Sequence[str], episodes: Optional[int], first: int,
+               skip: Optional[Sequence[set]]) -> list[tuple[int, int, int]]:
+    """The (row, family index, episode) triples R rows run, episode-major, less each row's `skip`."""
+    skip = [set()] * R if skip is None else [set(x) for x in skip]
+    require(len(skip) == R, "evaluate_rows skip", f"one set per agent ({R})", len(skip), ConfigError)
+    return [(r, f, i) for f, i in episode_plan(cfg, families, episodes, first) for r in range(R)
+            if (streams.FAMILIES[f], i) not in skip[r]]
+
+
+def _batch_inputs(agents: Sequence[Agent], comp: streams.Composer, cfg: EvalConfig, part: Sequence[tuple],
+                  blocked: bool):
+    """(programs, keys, params) of one `plan_batches` batch."""
+    programs, keys = compose_episodes(comp, cfg.seed, [p[1] for p in part], [p[2] for p in part])
+    params = batch_params(agents, [p[0] for p in part], blocks=list(range(len(agents))) if blocked else None)
+    return programs, keys, params
+
+
+def compile_rows(env, agents: Sequence[Agent], comp: streams.Composer, cfg: EvalConfig, *, ticks: int,
+                 batch: int, families: Sequence[str] = streams.FAMILIES, episodes: Optional[int] = None,
+                 chunk: int = 50, first: int = 0, skip: Optional[Sequence[set]] = None,
+                 model_blocks: Optional[bool] = None) -> int:
+    """Compile, without running them, the programs `evaluate_rows` with the same arguments runs (its
+    first batch's reset, chunk and tail: every batch of a group runs the same programs), so a caller
+    can compile one group on a host thread while the device runs another (`compile_rollout`).
+    Returns the number of tick programs compiled (0: nothing is planned)."""
+    models, model_blocks = _check_rows(agents, comp, model_blocks)
+    if len(set(models)) > 1 and not model_blocks:    # one rollout per model: all run one program
+        ids = [i for i, k in enumerate(models) if k == models[0]]
+        agents, skip = [agents[i] for i in ids], None if skip is None else [skip[i] for i in ids]
+        models = [models[0]] * len(ids)
+    plan = _rows_plan(len(agents), cfg, families, episodes, first, skip)
+    if not plan:
+        return 0
+    blocked = len(set(models)) > 1
+    part, _ = plan_batches(plan, len(agents), batch, blocked)[0]
+    programs, keys, params = _batch_inputs(agents, comp, cfg, part, blocked)
+    return compile_rollout(env, agents[0], programs, keys, ticks, chunk=chunk, split=cfg.split, params=params,
+                           blocks=len(agents) if blocked else 1)
 
 
 def plan_batches(plan: Sequence[tuple], rows: int, batch: int, blocked: bool) -> list[tuple[list, list[bool]]]:

@@ -18,10 +18,11 @@ from __future__ import annotations
 
 import dataclasses
 import re
+import threading
 import time
 import warnings
 from pathlib import Path
-from typing import NamedTuple, Optional, Sequence
+from typing import Callable, NamedTuple, Optional, Sequence
 
 from arms_jax.plumbing.errors import CheckpointError, ConfigError, did_you_mean
 from eval import baselines, online, report
@@ -281,10 +282,22 @@ def _evaluate_rows(st: _Setup, out: Path, families: Sequence[str], instructions:
     envs = [st.oracle_env if r == baselines.ORACLE else st.env for r in todo]
     groups = [[todo[i] for i in g] for g in online.group_agents(agents)]
     by_row = dict(zip(todo, zip(agents, envs)))
-    for group in groups:
+
+    def group_args(group):      # what a group's rollout runs on: shared by its compile-ahead job
+        assert all(by_row[r][1] is by_row[group[0]][1] for r in group)
+        # a group smaller than --batch (e.g. a row with its own weights, alone) is not padded up to it;
+        # the size counts the whole plan, so a resumed group keeps the batch of its first run
+        return dict(env=by_row[group[0]][1], agents=[by_row[r][0] for r in group], comp=st.comp, cfg=st.ecfg,
+                    ticks=st.ticks, batch=min(st.batch, len(group) * E * len(families)), families=families,
+                    skip=[{(lg.family, lg.spec.episode) for lg in have[r]} for r in group])
+    ahead = None
+    if len(groups) > 1 and st.ecfg.compile_ahead:
+        ahead = _compile_ahead([(" + ".join(g), lambda g=g: online.compile_rows(**group_args(g)))
+                                for g in groups[1:]])
+    for gi, group in enumerate(groups):
+        if gi == 1 and ahead is not None:
+            ahead.join()        # the later groups' programs are compiled (or being compiled: wait for them)
         group_agents = [by_row[r][0] for r in group]
-        row_env = by_row[group[0]][1]
-        assert all(by_row[r][1] is row_env for r in group)
         # a row kept by a resume keeps no per-tick records: its old episodes' runs are gone
         want = [k for k in keep_records if k in group_agents[0].record and not any(have[r] for r in group)]
         paths = [out / "logs" / f"{slug(r)}.jsonl" for r in group]
@@ -295,13 +308,9 @@ def _evaluate_rows(st: _Setup, out: Path, families: Sequence[str], instructions:
             append_jsonl_many({paths[i]: [lg for j, lg in done if j == i] for i in {j for j, _ in done}})
 
         t0 = time.perf_counter()
-        # a group smaller than --batch (e.g. a row with its own weights, alone) is not padded up to it;
-        # the size counts the whole plan, so a resumed group keeps the batch of its first run
-        batch = min(st.batch, len(group) * E * len(families))
-        logs_r, stats_r = online.evaluate_rows(row_env, group_agents, st.comp, st.ecfg, ticks=st.ticks,
-                                               batch=batch, families=families, keep_runs=bool(want),
-                                               skip=[{(lg.family, lg.spec.episode) for lg in have[r]}
-                                                     for r in group], on_batch=keep)
+        args = group_args(group)
+        batch = args["batch"]
+        logs_r, stats_r = online.evaluate_rows(**args, keep_runs=bool(want), on_batch=keep)
         wall = time.perf_counter() - t0
         order = _plan_order(families, E)
         for r, path, logs, stats in zip(group, paths, logs_r, stats_r):
@@ -326,6 +335,22 @@ def _evaluate_rows(st: _Setup, out: Path, families: Sequence[str], instructions:
         failures[r] = tally(verdicts)
     extra = {r: extra[r] for r in st.rows}
     return results, extra, failures, kept
+
+
+def _compile_ahead(jobs: Sequence[tuple[str, Callable[[], int]]]) -> threading.Thread:
+    """Run the (name, compile job) pairs in order on one host thread, started here. XLA compiles
+    without the GIL, so a group's programs compile while the device runs the group before it; a job
+    that fails is a warning, and its group then compiles when it runs."""
+    def work():
+        for name, job in jobs:
+            try:
+                job()
+            except Exception as e:  # noqa: BLE001 - the group's own run raises it where it matters
+                warnings.warn(f"eval.compile_ahead: compiling {name} ahead failed ({type(e).__name__}: {e}); "
+                              "it compiles when it runs", RuntimeWarning)
+    thread = threading.Thread(target=work, name="arms-compile-ahead", daemon=True)
+    thread.start()
+    return thread
 
 
 def _meta(st: _Setup, ckpt: Optional[str], instructions: Optional[str]) -> dict:

@@ -330,3 +330,39 @@ def test_rows_on_their_own_weights_run_as_model_blocks_equal_to_alone(tmp_path):
                 else:
                     assert ax[name] == ay[name], (a.name, name)
         np.testing.assert_array_equal(st1["records"]["backbone_called"], stats[k]["records"]["backbone_called"])
+
+
+def test_compile_ahead_compiles_the_later_group_on_its_own_thread(tmp_path):
+    """eval.compile_ahead=true: of two rollout groups (ARMS; the Oracle,
+    on its own env), the Oracle's reset and tick programs compile on the compile-ahead thread while
+    ARMS runs, and never again on the main thread; its logs equal its own `online.evaluate` run."""
+    import threading
+
+    from jax import monitoring
+
+    from eval import baselines as B
+    from eval import online
+    from eval.rollout_log import write_jsonl
+
+    compiled = []
+
+    def listen(event, secs, fun_name=None, **_):
+        if event == "/jax/core/compile/backend_compile_duration" and fun_name in ("jit(start)", "jit(run)"):
+            compiled.append((fun_name[4:-1], threading.current_thread().name))
+    monitoring.register_event_duration_secs_listener(listen)
+    try:
+        cfg = config_lib.override(config_lib.preset("tiny"), {"stream.skill_ticks": "6", "eval.compile_ahead": "true"})
+        st = suites._setup(cfg, None, 2, (B.ORACLE_DECISIONS, B.ORACLE), None, 2, 30, ("B",))
+        st = st._replace(rows=(B.ARMS, B.ORACLE))
+        assert st.ecfg.compile_ahead is True
+        suites._evaluate_rows(st, tmp_path, ("B",), None)
+    finally:
+        monitoring.unregister_event_duration_listener(listen)
+    on_thread = [f for f, t in compiled if t == "arms-compile-ahead"]
+    on_main = [f for f, t in compiled if t != "arms-compile-ahead"]
+    assert sorted(on_thread) == ["run", "start"]                   # the Oracle's, ahead
+    assert sorted(on_main) == ["run", "start"]                     # ARMS's only
+    alone, _ = online.evaluate(st.oracle_env, suites._agent(st, B.ORACLE, None), st.comp, st.ecfg, ticks=30,
+                               batch=2, families=("B",))
+    write_jsonl(tmp_path / "alone.jsonl", alone)
+    assert (tmp_path / "logs" / "oracle_human.jsonl").read_text() == (tmp_path / "alone.jsonl").read_text()
