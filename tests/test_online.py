@@ -147,6 +147,49 @@ def test_oracle_rollout_logs_match_its_task_table():
         assert (lg.arm_distance > 0).all()
 
 
+
+def test_compile_rows_leaves_its_rollout_nothing_to_compile():
+    """`compile_rows` on a host thread compiles the reset and tick programs `evaluate_rows` then runs
+    with the same arguments (the Oracle, as test_oracle_rollout_logs_match_its_task_table, so the
+    persistent cache makes it cheap): the rollout compiles neither again, and its logs equal those
+    of a fresh env's run that compiled its own."""
+    import threading
+
+    from jax import monitoring
+
+    from eval.rollout_log import to_json
+    from sim_mjx.config import SimConfig
+    from sim_mjx.env import DualArmEnv
+
+    compiled = []
+
+    def listen(event, secs, fun_name=None, **_):
+        if event == "/jax/core/compile/backend_compile_duration" and fun_name in ("jit(start)", "jit(run)"):
+            compiled.append((fun_name, threading.current_thread().name))
+    cfg = EvalConfig(episodes_per_family=1)
+    kw = dict(ticks=60, batch=2, families=("A", "C"))
+    monitoring.register_event_duration_secs_listener(listen)
+    try:
+        env = DualArmEnv(SimConfig(num_slots=8))
+        comp = online.composer_for(env, 1300)
+        agents = [online.oracle_agent()]
+        got = []
+        thread = threading.Thread(target=lambda: got.append(online.compile_rows(env, agents, comp, cfg, **kw)),
+                                  name="ahead")
+        thread.start()
+        thread.join()
+        logs, _ = online.evaluate_rows(env, agents, comp, cfg, **kw)
+        fresh = DualArmEnv(SimConfig(num_slots=8))
+        again, _ = online.evaluate_rows(fresh, agents, online.composer_for(fresh, 1300), cfg, **kw)
+    finally:
+        monitoring.unregister_event_duration_listener(listen)
+    assert got == [1]                                            # 60 ticks = 2 chunks of 30: no tail
+    assert sorted(f for f, t in compiled if t == "ahead") == ["jit(run)", "jit(start)"]
+    assert sorted(f for f, t in compiled if t != "ahead") == ["jit(run)", "jit(start)"]   # the fresh env's only
+    assert [to_json(lg) for lg in logs[0]] == [to_json(lg) for lg in again[0]]
+    assert online.compile_rows(env, agents, comp, cfg, ticks=60, batch=2, families=("A",), skip=[{("A", 0)}]) == 0
+
+
 def test_plan_batches_give_every_row_an_equal_block():
     plan = [(r, f, i) for f in range(2) for i in range(3) for r in range(3) if not (r == 2 and i > 0)]
     # not blocked: consecutive runs, the last padded with its first entry

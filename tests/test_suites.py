@@ -1,6 +1,7 @@
 """Evaluation suites end to end (the long-stream suite; table2 runs in the demo and CLI tests)."""
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
@@ -332,37 +333,67 @@ def test_rows_on_their_own_weights_run_as_model_blocks_equal_to_alone(tmp_path):
         np.testing.assert_array_equal(st1["records"]["backbone_called"], stats[k]["records"]["backbone_called"])
 
 
-def test_compile_ahead_compiles_the_later_group_on_its_own_thread(tmp_path):
-    """eval.compile_ahead=true: of two rollout groups (ARMS; the Oracle,
-    on its own env), the Oracle's reset and tick programs compile on the compile-ahead thread while
-    ARMS runs, and never again on the main thread; its logs equal its own `online.evaluate` run."""
-    import threading
 
-    from jax import monitoring
+def test_compile_ahead_compiles_the_later_group_on_a_thread_before_it_runs(tmp_path, monkeypatch):
+    """eval.compile_ahead=true, two rollout groups (ARMS; the Oracle on its own env): the Oracle's
+    programs are compiled (`online.compile_rows`, with exactly the arguments its rollout then gets) on
+    the compile-ahead thread, started before ARMS runs and finished before the Oracle runs; false
+    compiles nothing ahead; a compile that fails is a warning and the suite goes on. The rollouts are
+    stand-ins (hand-built logs): tests/test_online.py checks that compile_rows leaves its rollout
+    nothing to compile."""
+    import threading
+    import time
 
     from eval import baselines as B
     from eval import online
-    from eval.rollout_log import write_jsonl
+    from eval.rollout_log import ForegroundTask
+    from rollout_scenes import BOX, LEFT, Scene
 
-    compiled = []
+    fg = ForegroundTask(((1, BOX),), 0)
+    events, calls = [], {}
 
-    def listen(event, secs, fun_name=None, **_):
-        if event == "/jax/core/compile/backend_compile_duration" and fun_name in ("jit(start)", "jit(run)"):
-            compiled.append((fun_name[4:-1], threading.current_thread().name))
-    monitoring.register_event_duration_secs_listener(listen)
-    try:
-        cfg = config_lib.override(config_lib.preset("tiny"), {"stream.skill_ticks": "6", "eval.compile_ahead": "true"})
-        st = suites._setup(cfg, None, 2, (B.ORACLE_DECISIONS, B.ORACLE), None, 2, 30, ("B",))
-        st = st._replace(rows=(B.ARMS, B.ORACLE))
-        assert st.ecfg.compile_ahead is True
-        suites._evaluate_rows(st, tmp_path, ("B",), None)
-    finally:
-        monitoring.unregister_event_duration_listener(listen)
-    on_thread = [f for f, t in compiled if t == "arms-compile-ahead"]
-    on_main = [f for f, t in compiled if t != "arms-compile-ahead"]
-    assert sorted(on_thread) == ["run", "start"]                   # the Oracle's, ahead
-    assert sorted(on_main) == ["run", "start"]                     # ARMS's only
-    alone, _ = online.evaluate(st.oracle_env, suites._agent(st, B.ORACLE, None), st.comp, st.ecfg, ticks=30,
-                               batch=2, families=("B",))
-    write_jsonl(tmp_path / "alone.jsonl", alone)
-    assert (tmp_path / "logs" / "oracle_human.jsonl").read_text() == (tmp_path / "alone.jsonl").read_text()
+    def fake_eval(env, agents, comp, cfg, *, ticks, batch, families, keep_runs, skip, on_batch):
+        names = tuple(a.name for a in agents)
+        events.append(("evaluate", names, threading.current_thread().name))
+        calls[("evaluate", names)] = dict(env=env, agents=agents, comp=comp, cfg=cfg, ticks=ticks, batch=batch,
+                                          families=families, skip=skip)
+        logs = [[Scene(1000).move_arm(LEFT, 40, 160).log(f, foreground=fg, episode=i) for f in families
+                 for i in range(cfg.episodes_per_family)] for _ in agents]
+        return logs, [{"episodes": len(lg), "episodes_per_s": 1.0, "nan_resets": 0, "contact_full_ticks": 0,
+                       "rollout_rows": len(agents), "rollout_agents": list(range(len(agents))),
+                       "model_blocks": False} for lg in logs]
+
+    def fake_compile(**kw):
+        names = tuple(a.name for a in kw["agents"])
+        events.append(("compile", names, threading.current_thread().name))
+        calls[("compile", names)] = kw
+        time.sleep(0.3)                    # the first group is already running by now
+        if fail["now"]:
+            raise RuntimeError("no memory")
+        events.append(("compiled", names, threading.current_thread().name))
+        return 1
+
+    monkeypatch.setattr(online, "evaluate_rows", fake_eval)
+    monkeypatch.setattr(online, "compile_rows", fake_compile)
+    fail = {"now": False}
+    cfg = config_lib.override(config_lib.preset("tiny"), {"stream.skill_ticks": "200", "eval.compile_ahead": "true"})
+    st = suites._setup(cfg, None, 2, (B.ORACLE_DECISIONS, B.ORACLE), None, 2, 1000, ("A",))
+    st = st._replace(rows=(B.ARMS, B.ORACLE))
+    suites._evaluate_rows(st, tmp_path / "on", ("A",), None)
+    oracle = next(n for kind, n, _ in events if kind == "compile")
+    assert [(k, n == oracle) for k, n, _ in events] == [("compile", True), ("evaluate", False), ("compiled", True),
+                                                          ("evaluate", True)]
+    assert all(t == "arms-compile-ahead" for k, _, t in events if k != "evaluate")
+    assert all(t == threading.current_thread().name for k, _, t in events if k == "evaluate")
+    assert calls[("compile", oracle)] == calls[("evaluate", oracle)]      # the same env, agents, batch, plan
+
+    events.clear()
+    fail["now"] = True
+    with pytest.warns(RuntimeWarning, match="compile_ahead: compiling Oracle / Human ahead failed.*no memory"):
+        suites._evaluate_rows(st, tmp_path / "failed", ("A",), None)
+    assert [k for k, _, _ in events] == ["compile", "evaluate", "evaluate"]
+
+    events.clear()
+    off = st._replace(ecfg=dataclasses.replace(st.ecfg, compile_ahead=False))
+    suites._evaluate_rows(off, tmp_path / "off", ("A",), None)
+    assert [k for k, _, _ in events] == ["evaluate", "evaluate"]
