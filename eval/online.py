@@ -548,14 +548,14 @@ def compile_rows(env, agents: Sequence[Agent], comp: streams.Composer, cfg: Eval
     can compile one group on a host thread while the device runs another (`compile_rollout`).
     Returns the number of tick programs compiled (0: nothing is planned)."""
     models, model_blocks = _check_rows(agents, comp, model_blocks)
-    if len(set(models)) > 1 and not model_blocks:    # one rollout per model: all run one program
+    blocked = len(set(models)) > 1
+    if blocked and not model_blocks:    # one rollout per model, all one program: the first model's
         ids = [i for i, k in enumerate(models) if k == models[0]]
         agents, skip = [agents[i] for i in ids], None if skip is None else [skip[i] for i in ids]
-        models = [models[0]] * len(ids)
+        blocked = False
     plan = _rows_plan(len(agents), cfg, families, episodes, first, skip)
     if not plan:
         return 0
-    blocked = len(set(models)) > 1
     part, _ = plan_batches(plan, len(agents), batch, blocked)[0]
     programs, keys, params = _batch_inputs(agents, comp, cfg, part, blocked)
     return compile_rollout(env, agents[0], programs, keys, ticks, chunk=chunk, split=cfg.split, params=params,

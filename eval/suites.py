@@ -297,7 +297,8 @@ def _evaluate_rows(st: _Setup, out: Path, families: Sequence[str], instructions:
     for gi, group in enumerate(groups):
         if gi == 1 and ahead is not None:
             ahead.join()        # the later groups' programs are compiled (or being compiled: wait for them)
-        group_agents = [by_row[r][0] for r in group]
+        args = group_args(group)
+        group_agents = args["agents"]
         # a row kept by a resume keeps no per-tick records: its old episodes' runs are gone
         want = [k for k in keep_records if k in group_agents[0].record and not any(have[r] for r in group)]
         paths = [out / "logs" / f"{slug(r)}.jsonl" for r in group]
@@ -308,15 +309,13 @@ def _evaluate_rows(st: _Setup, out: Path, families: Sequence[str], instructions:
             append_jsonl_many({paths[i]: [lg for j, lg in done if j == i] for i in {j for j, _ in done}})
 
         t0 = time.perf_counter()
-        args = group_args(group)
-        batch = args["batch"]
         logs_r, stats_r = online.evaluate_rows(**args, keep_runs=bool(want), on_batch=keep)
         wall = time.perf_counter() - t0
         order = _plan_order(families, E)
         for r, path, logs, stats in zip(group, paths, logs_r, stats_r):
             logs = sorted(have[r] + logs, key=lambda lg: order[(lg.family, lg.spec.episode)])
             write_jsonl(path, logs)          # in plan order, as a run without a resume writes it
-            extra[r] = {"episodes": len(logs), "batch": batch, "episodes_per_s": stats["episodes_per_s"],
+            extra[r] = {"episodes": len(logs), "batch": args["batch"], "episodes_per_s": stats["episodes_per_s"],
                         **({"resumed_with": len(have[r])} if have[r] else {}),
                         "wall_s": wall, "nan_resets": stats["nan_resets"],
                         "contact_full_ticks": stats["contact_full_ticks"], "device": str(jax.devices()[0]),
@@ -345,7 +344,7 @@ def _compile_ahead(jobs: Sequence[tuple[str, Callable[[], int]]]) -> threading.T
         for name, job in jobs:
             try:
                 job()
-            except Exception as e:  # noqa: BLE001 - the group's own run raises it where it matters
+            except Exception as e:  # the group's own run raises it where it matters
                 warnings.warn(f"eval.compile_ahead: compiling {name} ahead failed ({type(e).__name__}: {e}); "
                               "it compiles when it runs", RuntimeWarning)
     thread = threading.Thread(target=work, name="arms-compile-ahead", daemon=True)
