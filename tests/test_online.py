@@ -147,7 +147,6 @@ def test_oracle_rollout_logs_match_its_task_table():
         assert (lg.arm_distance > 0).all()
 
 
-
 @pytest.mark.slow   # one Oracle compile: 60-145 s cold on 2 cores; the suite's wiring is checked fast in test_suites
 def test_compile_rows_leaves_its_rollout_nothing_to_compile():
     """`compile_rows` on a host thread compiles the reset and tick programs `evaluate_rows` then runs

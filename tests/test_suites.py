@@ -333,7 +333,6 @@ def test_rows_on_their_own_weights_run_as_model_blocks_equal_to_alone(tmp_path):
         np.testing.assert_array_equal(st1["records"]["backbone_called"], stats[k]["records"]["backbone_called"])
 
 
-
 def test_compile_ahead_compiles_the_later_group_on_a_thread_before_it_runs(tmp_path, monkeypatch):
     """eval.compile_ahead=true, two rollout groups (ARMS; the Oracle on its own env): the Oracle's
     programs are compiled (`online.compile_rows`, with exactly the arguments its rollout then gets) on
@@ -342,7 +341,6 @@ def test_compile_ahead_compiles_the_later_group_on_a_thread_before_it_runs(tmp_p
     stand-ins (hand-built logs): tests/test_online.py checks that compile_rows leaves its rollout
     nothing to compile."""
     import threading
-    import time
 
     from eval import baselines as B
     from eval import online
@@ -351,10 +349,14 @@ def test_compile_ahead_compiles_the_later_group_on_a_thread_before_it_runs(tmp_p
 
     fg = ForegroundTask(((1, BOX),), 0)
     events, calls = [], {}
+    started, first_ran = threading.Event(), threading.Event()   # the interleaving, without timing races
 
     def fake_eval(env, agents, comp, cfg, *, ticks, batch, families, keep_runs, skip, on_batch):
         names = tuple(a.name for a in agents)
+        if cfg.compile_ahead and not first_ran.is_set():
+            assert started.wait(30)        # the first group runs while the later one compiles
         events.append(("evaluate", names, threading.current_thread().name))
+        first_ran.set()
         calls[("evaluate", names)] = dict(env=env, agents=agents, comp=comp, cfg=cfg, ticks=ticks, batch=batch,
                                           families=families, skip=skip)
         logs = [[Scene(1000).move_arm(LEFT, 40, 160).log(f, foreground=fg, episode=i) for f in families
@@ -367,7 +369,8 @@ def test_compile_ahead_compiles_the_later_group_on_a_thread_before_it_runs(tmp_p
         names = tuple(a.name for a in kw["agents"])
         events.append(("compile", names, threading.current_thread().name))
         calls[("compile", names)] = kw
-        time.sleep(0.3)                    # the first group is already running by now
+        started.set()
+        assert first_ran.wait(30)          # still compiling while the first group runs
         if fail["now"]:
             raise RuntimeError("no memory")
         events.append(("compiled", names, threading.current_thread().name))
@@ -388,6 +391,8 @@ def test_compile_ahead_compiles_the_later_group_on_a_thread_before_it_runs(tmp_p
     assert calls[("compile", oracle)] == calls[("evaluate", oracle)]      # the same env, agents, batch, plan
 
     events.clear()
+    started.clear()
+    first_ran.clear()
     fail["now"] = True
     with pytest.warns(RuntimeWarning, match="compile_ahead: compiling Oracle / Human ahead failed.*no memory"):
         suites._evaluate_rows(st, tmp_path / "failed", ("A",), None)
