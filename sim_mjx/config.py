@@ -45,6 +45,9 @@ class SimConfig:
     # faster on an H100 (docs/BENCHMARKS.md "World: MJX Jacobian and the expert's share").
     mjx_jacobian: str = one_of("auto", ("auto", "dense", "sparse"))
     object_classes: tuple[str, ...] = ()
+    # Sides of the cup hull (a frustum of a regular polygon, 2 x sides vertices): the hull's narrow
+    # phase is most of MJX's physics step on a CPU (docs/BENCHMARKS.md "Inside the physics step").
+    cup_sides: int = ranged(12, lo=3, hi=16)
     camera: bool = False
     wrist_cameras: bool = False
     camera_width: int = ranged(64, lo=8, hi=1024)

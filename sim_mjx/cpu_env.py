@@ -118,7 +118,7 @@ class CpuDualArmEnv:
     # ---- per-env object classes in the C models --------------------------------------------------
     def _load_classes(self, slot_class: np.ndarray, idx: range) -> None:
         """Write the slot classes [len(idx), S] of envs `idx` into their MjModels (only what changed)."""
-        sc, tab = self.scene, _class_table_np()
+        sc, tab = self.scene, _class_table_np(self.scene.cfg.cup_sides)
         for i, s in zip(*np.nonzero(slot_class != self._loaded[idx.start:idx.stop])):
             b = idx[i]
             m, c = self.models[b], int(slot_class[i, s])

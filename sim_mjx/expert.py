@@ -214,9 +214,9 @@ def _constants(scene: Scene) -> _Constants:
         slot_body=np.asarray(scene.slot_body), slot_geom=np.asarray(scene.slot_geom),
         slot_kind=np.array([objects.KINDS.index(k) for k in scene.slot_kind], np.int32),
         palm_back=site_x - palm_front, tip_ahead=tip - site_x,
-        cup=np.asarray(objects.cup_vertices(), np.float32),
+        cup=np.asarray(objects.cup_vertices(scene.cfg.cup_sides), np.float32),
         pad_offset=float(abs(m.geom_pos[pad, 1])), pad_radius=float(m.geom_size[pad, 2]),
-        cup_radius=float(np.linalg.norm(objects.cup_vertices()[:, :2], axis=1).max()),
+        cup_radius=float(np.linalg.norm(objects.cup_vertices(scene.cfg.cup_sides)[:, :2], axis=1).max()),
         full_open=float(scene.finger_travel))
 
 

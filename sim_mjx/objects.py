@@ -28,8 +28,9 @@ from arms_jax.plumbing.errors import ConfigError, did_you_mean
 
 KINDS = ("sphere", "capsule", "box", "hull")
 
-# The cup lathe shared by all hull classes: two rings of 12 points, bottom
-# radius 3.0 cm, top radius 4.0 cm, height 9 cm (24 vertices <= 32).
+# The cup lathe shared by all hull classes: two rings of CUP_RINGS points (the
+# default of sim.cup_sides), bottom radius 3.0 cm, top radius 4.0 cm, height 9 cm
+# (24 vertices <= 32).
 CUP_RINGS = 12
 CUP_BOTTOM_R, CUP_TOP_R, CUP_HEIGHT = 0.030, 0.040, 0.090
 
@@ -66,7 +67,9 @@ class ObjectClass:
             return self.size[0]
         if self.kind == "box":
             return self.size[2]
-        return float(-cup_vertices()[:, 2].min())  # hull origin is its centre of mass
+        # hull origin is its centre of mass, whose height does not depend on the sides (every
+        # cross-section is the same regular polygon, scaled), so neither does this
+        return float(-cup_vertices()[:, 2].min())
 
     @property
     def grasp_width(self) -> float:
@@ -78,8 +81,8 @@ class ObjectClass:
 
     @property
     def inertia(self) -> np.ndarray:
-        """Principal moments of inertia [3] about the body origin (kg m^2)."""
-        return _mass_properties(self.kind, self.size, self.mass)
+        """Principal moments of inertia [3] about the body origin (kg m^2), the default cup hull."""
+        return _mass_properties(self.kind, self.size, self.mass, CUP_RINGS)
 
 
 def _rgba(r: int, g: int, b: int) -> tuple[float, float, float, float]:
@@ -128,29 +131,32 @@ def class_ids_of_kind(kind: str) -> np.ndarray:
     return np.array([i for i, c in enumerate(CLASSES) if c.kind == kind], np.int32)
 
 
-@functools.lru_cache(maxsize=1)
-def cup_vertices() -> np.ndarray:
-    """[24,3] float64 vertices of the cup hull, centred on its centre of mass."""
-    ang = np.arange(CUP_RINGS) * 2 * np.pi / CUP_RINGS
+@functools.lru_cache(maxsize=None)
+def cup_vertices(sides: int = CUP_RINGS) -> np.ndarray:
+    """[2 * sides, 3] float64 vertices of the cup hull (a frustum of a regular `sides`-gon, the
+    corners on the lathe's circles), centred on its centre of mass."""
+    if not 3 <= sides <= 16:
+        raise ConfigError(f"sim.cup_sides: expected 3..16 (the hull's 2 x sides vertices <= 32), got {sides}")
+    ang = np.arange(sides) * 2 * np.pi / sides
     rings = [np.stack([r * np.cos(ang), r * np.sin(ang), np.full_like(ang, z)], -1)
              for r, z in ((CUP_BOTTOM_R, 0.0), (CUP_TOP_R, CUP_HEIGHT))]
     hull = trimesh.convex.convex_hull(np.concatenate(rings))
     return np.asarray(hull.vertices - hull.center_mass)
 
 
-def _trimesh_of(kind: str, size: tuple[float, float, float]) -> trimesh.Trimesh:
+def _trimesh_of(kind: str, size: tuple[float, float, float], sides: int) -> trimesh.Trimesh:
     if kind == "sphere":
         return trimesh.creation.icosphere(subdivisions=3, radius=size[0])
     if kind == "capsule":
         return trimesh.creation.capsule(height=2 * size[1], radius=size[0], count=[16, 16])
     if kind == "box":
         return trimesh.creation.box(extents=2 * np.asarray(size))
-    return trimesh.convex.convex_hull(cup_vertices())
+    return trimesh.convex.convex_hull(cup_vertices(sides))
 
 
 @functools.lru_cache(maxsize=None)
-def _mass_properties(kind: str, size: tuple[float, float, float], mass: float) -> np.ndarray:
-    mesh = _trimesh_of(kind, size)
+def _mass_properties(kind: str, size: tuple[float, float, float], mass: float, sides: int) -> np.ndarray:
+    mesh = _trimesh_of(kind, size, sides)
     mesh.density = mass / mesh.volume
     moments = np.linalg.eigvalsh(mesh.moment_inertia)
     # trimesh's principal axes of a symmetric solid are the geom axes; sort them so
@@ -159,13 +165,15 @@ def _mass_properties(kind: str, size: tuple[float, float, float], mass: float) -
     return diag if np.allclose(np.sort(diag), moments, rtol=1e-6, atol=1e-12) else moments
 
 
-def class_table() -> dict[str, np.ndarray]:
-    """Per-class arrays for batched model fields: size [C,3], rgba [C,4], mass [C], inertia [C,3], kind [C]."""
+def class_table(cup_sides: int = CUP_RINGS) -> dict[str, np.ndarray]:
+    """Per-class arrays for batched model fields: size [C,3], rgba [C,4], mass [C], inertia [C,3], kind [C].
+
+    cup_sides: the cup hull's sides (sim.cup_sides), which the hull classes' inertia follows."""
     return {
         "size": np.array([c.size for c in CLASSES], np.float32),
         "rgba": np.array([c.rgba for c in CLASSES], np.float32),
         "mass": np.array([c.mass for c in CLASSES], np.float32),
-        "inertia": np.array([c.inertia for c in CLASSES], np.float32),
+        "inertia": np.array([_mass_properties(c.kind, c.size, c.mass, cup_sides) for c in CLASSES], np.float32),
         "kind": np.array([KINDS.index(c.kind) for c in CLASSES], np.int32),
         "rest_half_height": np.array([c.rest_half_height for c in CLASSES], np.float32),
         "rest_quat": np.array([c.rest_quat for c in CLASSES], np.float32),

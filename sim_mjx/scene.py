@@ -187,7 +187,7 @@ def _actuator_xml(side: str) -> str:
 def generate_mjcf(cfg: SimConfig) -> str:
     """The scene's MJCF text for `cfg` (physics options, arms, table, receptacles, object slots)."""
     park = park_positions(cfg.num_slots)
-    cup = " ".join(_v(v) for v in objects.cup_vertices())
+    cup = " ".join(_v(v) for v in objects.cup_vertices(cfg.cup_sides))
     head_pos, head_target = (0.0, -0.32, 0.62), (0.0, 0.38, 0.0)
     return f"""<mujoco model="arms_dual_arm">
 <compiler angle="radian" autolimits="true"/>
@@ -414,7 +414,7 @@ def slot_model(scene: Scene, mjx_model, slot_class):
     its slot is not checked here (see `env.place_object`).
     """
     import jax.numpy as jnp
-    tab = {k: jnp.asarray(v) for k, v in _class_table_np().items()}
+    tab = {k: jnp.asarray(v) for k, v in _class_table_np(scene.cfg.cup_sides).items()}
     g, b = jnp.asarray(scene.slot_geom), jnp.asarray(scene.slot_body)
     is_hull = jnp.asarray(np.array([k == "hull" for k in scene.slot_kind]))
     size = jnp.where(is_hull[:, None], mjx_model.geom_size[g], tab["size"][slot_class])
@@ -428,13 +428,13 @@ def slot_model(scene: Scene, mjx_model, slot_class):
     )
 
 
-@functools.lru_cache(maxsize=1)
-def _class_table_np() -> dict[str, np.ndarray]:
-    t = objects.class_table()
+@functools.lru_cache(maxsize=None)
+def _class_table_np(cup_sides: int) -> dict[str, np.ndarray]:
+    t = objects.class_table(cup_sides)
     rb = []
     for c in objects.CLASSES:  # bounding-sphere radius, as MuJoCo computes it per geom type
         r, h, z = c.size
         rb.append({"sphere": r, "capsule": r + h, "box": float(np.linalg.norm(c.size)),
-                   "hull": float(np.linalg.norm(objects.cup_vertices(), axis=1).max())}[c.kind])
+                   "hull": float(np.linalg.norm(objects.cup_vertices(cup_sides), axis=1).max())}[c.kind])
     t["rbound"] = np.array(rb, np.float32)
     return t

@@ -146,7 +146,9 @@ def test_bench_logs_times_every_format_on_the_same_logs(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("flags, named", [(["--solver", "Newton,PGS"], "--solver"),
-                                          (["--contact-budget", "64-16"], "--contact-budget")])
+                                          (["--contact-budget", "64-16"], "--contact-budget"),
+                                          (["--cup-sides", "12,eight"], "--cup-sides"),
+                                          (["--cup-sides", "12,20"], "sim.cup_sides")])
 def test_bench_sim_bad_flags_are_named(capsys, flags, named):
     from eval.bench import main
     assert main(["sim", "--columns", "physics", *flags]) == 1

@@ -8,6 +8,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from arms_jax import config
 from arms_jax.plumbing.errors import ConfigError, SimError
 from arms_jax.plumbing.sections import check_section
 from sim_mjx import objects
@@ -165,6 +166,42 @@ def test_inertia_matches_closed_form_and_mujoco():
                f'<geom {geom} mass="{cl.mass}"/></body></worldbody></mujoco>')
         m = mujoco.MjModel.from_xml_string(xml)
         np.testing.assert_allclose(np.sort(m.body_inertia[1]), np.sort(cl.inertia), rtol=3e-2, err_msg=cl.name)
+
+
+def test_cup_sides_change_only_the_hull_shape_and_its_inertia():
+    """sim.cup_sides: the hull is the frustum of a regular polygon with 2 x sides vertices; its centre
+    of mass, resting height and bounding radius do not depend on the sides (closed form: every
+    cross-section is the same polygon scaled, the corners on the lathe's circles); the inertia the
+    class table gives is MuJoCo's for that mesh, and a world built with it carries that mesh and
+    that inertia (MJX's model and MuJoCo C's)."""
+    from sim_mjx.scene import _class_table_np
+    hull = objects.CLASS_NAMES.index("mug")
+    r1, r2 = objects.CUP_BOTTOM_R, objects.CUP_TOP_R     # a frustum's centroid height, any polygon
+    z_com = objects.CUP_HEIGHT * (r1 * r1 + 2 * r1 * r2 + 3 * r2 * r2) / (4 * (r1 * r1 + r1 * r2 + r2 * r2))
+    for sides in (6, 8, 12, 16):
+        v = objects.cup_vertices(sides)
+        assert v.shape == (2 * sides, 3)
+        np.testing.assert_allclose(-v[:, 2].min(), z_com, rtol=1e-9)
+        np.testing.assert_allclose(_class_table_np(sides)["rbound"][hull], _class_table_np(12)["rbound"][hull],
+                                   rtol=1e-6)
+        cup = " ".join(f"{x:.9g}" for x in v.ravel())
+        m = mujoco.MjModel.from_xml_string(
+            f'<mujoco><asset><mesh name="cup" vertex="{cup}"/></asset><worldbody><body><freejoint/>'
+            f'<geom type="mesh" mesh="cup" mass="0.25"/></body></worldbody></mujoco>')
+        np.testing.assert_allclose(np.sort(m.body_inertia[1]), np.sort(objects.class_table(sides)["inertia"][hull]),
+                                   rtol=1e-4, err_msg=str(sides))
+    assert not np.allclose(objects.class_table(6)["inertia"][hull], objects.class_table(12)["inertia"][hull])
+    sc = build_scene(SimConfig(num_slots=4, cup_sides=8))
+    assert sc.model.mesh_vertnum[0] == 16
+    cls = np.array([int(sc.slot_classes(s)[0]) for s in range(sc.num_slots)])
+    hull_slot = sc.slot_kind.index("hull")
+    cls[hull_slot] = hull
+    mm = slot_model(sc, sc.mjx_model("jax"), jax.numpy.asarray(cls))
+    np.testing.assert_allclose(np.asarray(mm.body_inertia)[sc.slot_body[hull_slot]],
+                               objects.class_table(8)["inertia"][hull], rtol=1e-6)
+    for bad in (2, 17):
+        with pytest.raises(ConfigError, match="sim.cup_sides"):
+            config.override(config.preset("tiny"), {"sim.cup_sides": str(bad)})
 
 
 def test_duplicates_identical(scene):

@@ -13,8 +13,11 @@ A tick is one 50 Hz control step (`substeps` physics steps). `--contact-budget`
 times the MJX columns under several contact budgets in one run (points/pairs:
 `sim.max_contact_points` / `sim.max_geom_pairs`, 0/0 = every contact slot), and
 `--jacobian` under several MJX Jacobian layouts (`sim.mjx_jacobian`), `--solver` under
-several constraint solvers (`sim.solver`); `speedup` is each MJX row's rate over the first
-variant listed at the same column and batch.
+several constraint solvers (`sim.solver`), `--cup-sides` with several cup hulls
+(`sim.cup_sides`); a column's variants are all compiled first, then timed in turn
+(best of `--repeats` rounds after a warm-up round), so a shared host's drift hits them
+alike; `speedup` is each MJX row's rate over the first variant listed at the same
+column and batch.
 """
 from __future__ import annotations
 
@@ -41,6 +44,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "auto, dense, sparse")
     p.add_argument("--solver", default="", help="comma list of constraint solvers (sim.solver): Newton, CG "
                    "(default: the SimConfig default)")
+    p.add_argument("--cup-sides", default="", help="comma list of cup hull sides (sim.cup_sides), e.g. 12,8,6 "
+                   "(default: the SimConfig default)")
     p.add_argument("--cpu-kinematics", default="host", help="comma list of frame sources for c_expert: "
                    "host (mj_kinematics per world), jax (mjx.kinematics in the jitted expert)")
     p.add_argument("--out", default="runs/bench", help="directory for sim.md / sim.jsonl")
@@ -54,6 +59,13 @@ def _csv(text: str, options=None, field="") -> list[str]:
             raise ConfigError(f"{field}: expected a comma list of {', '.join(options)}, got {t!r}"
                               + did_you_mean(t, options))
     return items
+
+
+def _int(text: str, field: str) -> int:
+    from arms_jax.plumbing.errors import ConfigError
+    if not text.isdigit():
+        raise ConfigError(f"{field}: expected a comma list of ints, got {text!r}")
+    return int(text)
 
 
 def _budgets(text: str) -> list[tuple[int, int]]:
@@ -113,17 +125,17 @@ def _init(env, scene, batch: int):
     return jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(0), batch))
 
 
-def _time_jax(impl: str, column: str, batch: int, args, budget: tuple[int, int], jacobian: str = "auto",
-              solver: str = "Newton") -> dict:
+def _prepare_jax(impl: str, column: str, batch: int, args, budget: tuple[int, int], jacobian: str = "auto",
+                 solver: str = "Newton", cup_sides: int = 12):
+    """(call, compile seconds): `call()` advances the variant's batch `args.ticks` ticks and blocks."""
     import jax
 
-    from eval.bench.common import time_call
     from sim_mjx.config import SimConfig
     from sim_mjx.env import DualArmEnv
 
     cfg = SimConfig(num_envs=batch, impl=impl, num_slots=args.num_slots, camera=column in ("camera", "full"),
                     max_contact_points=budget[0], max_geom_pairs=budget[1], mjx_jacobian=jacobian,
-                    solver=solver)
+                    solver=solver, cup_sides=cup_sides)
     env = DualArmEnv(cfg)
     fn = _tick_fn(env, column, env.scene, args.ticks)
     box = list(_init(env, env.scene, batch))
@@ -133,12 +145,23 @@ def _time_jax(impl: str, column: str, batch: int, args, budget: tuple[int, int],
 
     def call():
         box[:] = jax.block_until_ready(fn(*box))
-    secs = min(time_call(call, warmup=0, repeats=args.repeats))
-    return {"impl": impl, "column": column, "batch": batch, "ticks_per_s": batch * args.ticks / secs,
-            "ms_per_tick": 1e3 * secs / args.ticks, "compile_s": compile_s}
+    return call, compile_s
 
 
-def _time_mujoco_c(batch: int, nthread: int, args) -> dict:
+def _time_interleaved(calls: list, repeats: int) -> list[float]:
+    """Best seconds per call of each of `calls`, timed in turn `repeats` rounds (a shared host's drift
+    hits every variant alike) after one warm-up round."""
+    from eval.bench.common import time_call
+    best = [float("inf")] * len(calls)
+    for r in range(repeats + 1):
+        for i, call in enumerate(calls):
+            secs = time_call(call, warmup=0, repeats=1)[0]
+            if r:
+                best[i] = min(best[i], secs)
+    return best
+
+
+def _time_mujoco_c(batch: int, nthread: int, args, cup_sides: int) -> dict:
     import mujoco
     import numpy as np
     from mujoco import rollout
@@ -147,7 +170,7 @@ def _time_mujoco_c(batch: int, nthread: int, args) -> dict:
     from sim_mjx.config import SimConfig
     from sim_mjx.scene import build_scene
 
-    scene = build_scene(SimConfig(num_slots=args.num_slots))
+    scene = build_scene(SimConfig(num_slots=args.num_slots, cup_sides=cup_sides))
     m = scene.model
     d = mujoco.MjData(m)
     d.qpos[:] = scene.home_qpos()
@@ -163,6 +186,7 @@ def _time_mujoco_c(batch: int, nthread: int, args) -> dict:
     with rollout.Rollout(nthread=nthread) as r:
         secs = min(time_call(lambda: r.rollout(m, datas, x0, ctrl), warmup=1, repeats=args.repeats))
     return {"impl": f"mujoco C, {nthread} thread{'s' if nthread > 1 else ''}", "column": "physics",
+            "cup_sides": cup_sides,
             "batch": batch, "ticks_per_s": batch * args.ticks / secs, "ms_per_tick": 1e3 * secs / args.ticks,
             "compile_s": 0.0}
 
@@ -233,30 +257,43 @@ def run(args: argparse.Namespace) -> int:
     budgets = _budgets(args.contact_budget)
     jacobians = _csv(args.jacobian, ("auto", "dense", "sparse"), "--jacobian")
     solvers = _csv(args.solver, ("Newton", "CG"), "--solver") or [SimConfig().solver]
+    sides = [_int(t, "--cup-sides") for t in _csv(args.cup_sides)] or [SimConfig().cup_sides]
+    from arms_jax.plumbing.sections import check_section
+    for n in sides:                        # a bad value is named now, not an error row after compiles
+        check_section(SimConfig(cup_sides=n), "sim")
     rows = []
     for b in batches:
         for impl in impls:
             for col in [c for c in columns if c not in ("mujoco_c", "c_expert")]:
-                for bud, jac, sol in [(bud, jac, sol) for bud in budgets for jac in jacobians for sol in solvers]:
+                variants, calls = [], []
+                for bud, jac, sol, n in [(bud, jac, sol, n) for bud in budgets for jac in jacobians
+                                         for sol in solvers for n in sides]:
                     row = {"impl": impl, "column": col, "batch": b, "budget": "%d/%d" % bud, "jacobian": jac,
-                           "solver": sol}
-                    try:
-                        rows.append({**row, **_time_jax(impl, col, b, args, bud, jac, sol)})
+                           "solver": sol, "cup_sides": n}
+                    try:        # every variant compiled first, then timed in turn
+                        call, compile_s = _prepare_jax(impl, col, b, args, bud, jac, sol, n)
+                        variants.append({**row, "compile_s": compile_s})
+                        calls.append(call)
                     except Exception as e:  # an impl missing here (e.g. warp without a GPU) is a row, not a crash
                         rows.append({**row, "error": f"{type(e).__name__}: {e}"[:120]})
+                        print(rows[-1], flush=True)
+                for row, secs in zip(variants, _time_interleaved(calls, args.repeats) if calls else []):
+                    rows.append({**row, "ticks_per_s": b * args.ticks / secs, "ms_per_tick": 1e3 * secs / args.ticks})
                     print(rows[-1], flush=True)
+                del calls                           # the variants' device buffers go before the next column
         if "mujoco_c" in columns:
             for n in sorted({os.cpu_count() or 1, 1}, reverse=True):
-                rows.append(_time_mujoco_c(b, n, args))
-                print(rows[-1], flush=True)
+                for k in sides:
+                    rows.append(_time_mujoco_c(b, n, args, k))
+                    print(rows[-1], flush=True)
         if "c_expert" in columns:
             for kin in _csv(args.cpu_kinematics, ("host", "jax"), "--cpu-kinematics"):
                 rows += _time_c_expert(b, kin, args)
                 print(rows[-2], rows[-1], sep="\n", flush=True)
-    # side by side: each MJX row against the first variant listed (impl, budget, layout, solver)
+    # side by side: each MJX row against the first variant listed (impl, budget, layout, solver, cup)
     add_speedups([r for r in rows if r["impl"] in impls and r.get("ms_per_tick")], "ms_per_tick", ("column", "batch"))
-    cols = ("impl", "column", "batch", "budget", "jacobian", "solver", "ticks_per_s", "ms_per_tick", "compile_s", "speedup",
-            "ratio", "error")
+    cols = ("impl", "column", "batch", "budget", "jacobian", "solver", "cup_sides", "ticks_per_s", "ms_per_tick",
+            "compile_s", "speedup", "ratio", "error")
     rows = [{c: r.get(c, "") for c in cols} for r in rows]
     write_results(args.out, "sim", rows, header=f"ticks per call {args.ticks}, num_slots {args.num_slots}, "
                   "camera 64x64 (SimConfig defaults)\n")
