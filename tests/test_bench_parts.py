@@ -75,3 +75,28 @@ def test_collision_groups_split_the_collision_stage(world):
     assert dist.shape[0] > budget and (np.asarray(d1._impl.contact.dist) < 0).any()
     np.testing.assert_array_equal(np.sort(np.asarray(-jax.lax.top_k(-dist, budget)[0])),
                                   np.sort(np.asarray(d1._impl.contact.dist)))
+
+
+@pytest.mark.parametrize("num_slots", [4, 8, 16])
+def test_bench_layout_puts_every_object_apart_and_clear_of_the_receptacles(num_slots):
+    """The sim benches' states (`eval.bench.sim.bench_layout`): every object's footprint on the table
+    (its axis-aligned box in the rest pose) overlaps no other object's and no receptacle's (walls
+    included), so the timed world starts at rest rather than objects pushing each other apart."""
+    from eval.bench.sim import bench_layout
+    from sim_mjx import objects
+    from sim_mjx.config import SimConfig
+    from sim_mjx.scene import WALL_T, build_scene
+
+    sc = build_scene(SimConfig(num_slots=num_slots))
+    boxes = []
+    for slot, cls, pos, quat in bench_layout(sc):
+        c = objects.CLASSES[cls]
+        r = c.size[0]
+        half = {"sphere": (r, r), "capsule": (c.size[1] + r, r), "box": c.size[:2],
+                "hull": (objects.CUP_TOP_R, objects.CUP_TOP_R)}[c.kind]   # capsules lie along x
+        assert slot in range(num_slots) and int(cls) in sc.slot_classes(slot) and pos[2] == c.rest_half_height
+        boxes.append((np.array(pos[:2]), np.array(half)))
+    walls = [(np.array(rc.pos[:2]), np.array(rc.half_size[:2]) + 2 * WALL_T) for rc in sc.receptacles.values()]
+    for i, (p, h) in enumerate(boxes):
+        for q, g in boxes[i + 1:] + walls:
+            assert (np.abs(p - q) >= h + g).any(), (i, p, q)

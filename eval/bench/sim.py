@@ -108,19 +108,31 @@ def _tick_fn(env, column: str, scene, ticks: int):
     return jax.jit(run, donate_argnums=(0, 1))
 
 
+def bench_layout(scene) -> list[tuple[int, int, tuple[float, float, float], tuple[float, ...]]]:
+    """[(slot, class id, pos, quat)]: every slot's first class resting on the table, apart.
+
+    Rows of four 14 cm apart in x (a lying capsule reaches 7.8 cm from its centre, a cup 4 cm), 9 cm
+    apart in y (a slot and the one four on share a kind: two spheres or cups 8 cm across), in front of
+    the receptacles (their front walls start at y 0.358; the second row reaches 0.35)."""
+    from sim_mjx import objects
+    xs, ys = (-0.21, -0.07, 0.07, 0.21), (0.22, 0.31, 0.13, 0.04)
+    out = []
+    for slot in range(scene.num_slots):
+        cls = int(scene.slot_classes(slot)[0])
+        c = objects.CLASSES[cls]
+        out.append((slot, cls, (xs[slot % 4], ys[slot // 4], c.rest_half_height), c.rest_quat))
+    return out
+
+
 def _init(env, scene, batch: int):
     import jax
 
-    from sim_mjx import expert, objects
-    spots = [(-0.12, 0.30), (0.12, 0.30), (0.0, 0.25), (0.02, 0.40)]
+    from sim_mjx import expert
 
     def one(k):
         s = env.reset(k)
-        for slot in range(scene.num_slots):
-            cls = int(scene.slot_classes(slot)[0])
-            xy = spots[slot % len(spots)]
-            c = objects.CLASSES[cls]
-            s = env.place_object(s, slot, cls, (xy[0], xy[1] + 0.1 * (slot // 4), c.rest_half_height), c.rest_quat)
+        for slot, cls, pos, quat in bench_layout(scene):
+            s = env.place_object(s, slot, cls, pos, quat)
         return s, expert.expert_init(scene)
     return jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(0), batch))
 
@@ -198,17 +210,14 @@ def _time_c_expert(batch: int, kinematics: str, args) -> list[dict]:
     import numpy as np
     from mujoco import rollout
 
-    from sim_mjx import cpu_env, expert, objects
+    from sim_mjx import cpu_env, expert
     from sim_mjx.config import SimConfig
 
     env = cpu_env.CpuDualArmEnv(SimConfig(num_envs=batch, num_slots=args.num_slots))
     sc = env.scene
-    spots = [(-0.12, 0.30), (0.12, 0.30), (0.0, 0.25), (0.02, 0.40)]  # as _init: every slot on the table
     s0 = env.reset(np.zeros(2, np.uint32))
-    for slot in range(sc.num_slots):
-        cls = int(sc.slot_classes(slot)[0])
-        c, xy = objects.CLASSES[cls], spots[slot % len(spots)]
-        s0 = env.place_object(s0, slot, cls, (xy[0], xy[1] + 0.1 * (slot // 4), c.rest_half_height), c.rest_quat)
+    for slot, cls, pos, quat in bench_layout(sc):                 # as _init
+        s0 = env.place_object(s0, slot, cls, pos, quat)
     cmds = expert.stack_commands(expert.command(0, expert.receptacle_target(sc, "bin"), cmd_id=1),
                                  expert.command(1, expert.receptacle_target(sc, "tray"), cmd_id=1))
     t0 = time.perf_counter()
