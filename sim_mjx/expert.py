@@ -208,15 +208,16 @@ def _constants(scene: Scene) -> _Constants:
     palm_front = float(m.geom_pos[palm, 0] + m.geom_size[palm, 0])
     pad = gid("left/finger_a_pad")
     tip = float(m.body_pos[m.geom_bodyid[pad], 0] + m.geom_pos[pad, 0] + m.geom_size[pad, 0])
+    cup = objects.cup_vertices(scene.cfg.cup_sides)
     return _Constants(
         geom=ik.stack([ik.arm_geometry(m, s) for s in ("left", "right")]),
         ee_site=np.asarray(scene.ee_site), finger_qadr=np.asarray(scene.gripper_qpos_adr[:, 0]),
         slot_body=np.asarray(scene.slot_body), slot_geom=np.asarray(scene.slot_geom),
         slot_kind=np.array([objects.KINDS.index(k) for k in scene.slot_kind], np.int32),
         palm_back=site_x - palm_front, tip_ahead=tip - site_x,
-        cup=np.asarray(objects.cup_vertices(scene.cfg.cup_sides), np.float32),
+        cup=np.asarray(cup, np.float32),
         pad_offset=float(abs(m.geom_pos[pad, 1])), pad_radius=float(m.geom_size[pad, 2]),
-        cup_radius=float(np.linalg.norm(objects.cup_vertices(scene.cfg.cup_sides)[:, :2], axis=1).max()),
+        cup_radius=float(np.linalg.norm(cup[:, :2], axis=1).max()),
         full_open=float(scene.finger_travel))
 
 

@@ -61,13 +61,6 @@ def _csv(text: str, options=None, field="") -> list[str]:
     return items
 
 
-def _int(text: str, field: str) -> int:
-    from arms_jax.plumbing.errors import ConfigError
-    if not text.isdigit():
-        raise ConfigError(f"{field}: expected a comma list of ints, got {text!r}")
-    return int(text)
-
-
 def _budgets(text: str) -> list[tuple[int, int]]:
     """[(max_contact_points, max_geom_pairs)] from "64/16,0/0" (empty: the SimConfig defaults)."""
     from arms_jax.plumbing.errors import ConfigError
@@ -254,7 +247,7 @@ def run(args: argparse.Namespace) -> int:
     import jax
 
     from arms_jax.plumbing import compile_cache
-    from eval.bench.common import add_speedups, write_results
+    from eval.bench.common import add_speedups, int_list, write_results
     from sim_mjx.config import SimConfig
     compile_cache.enable()  # first compiles of the world take minutes on a small CPU
     columns = _csv(args.columns, COLUMNS, "--columns")
@@ -266,7 +259,7 @@ def run(args: argparse.Namespace) -> int:
     budgets = _budgets(args.contact_budget)
     jacobians = _csv(args.jacobian, ("auto", "dense", "sparse"), "--jacobian")
     solvers = _csv(args.solver, ("Newton", "CG"), "--solver") or [SimConfig().solver]
-    sides = [_int(t, "--cup-sides") for t in _csv(args.cup_sides)] or [SimConfig().cup_sides]
+    sides = int_list(args.cup_sides, "--cup-sides") if args.cup_sides.strip() else [SimConfig().cup_sides]
     from arms_jax.plumbing.sections import check_section
     for n in sides:                        # a bad value is named now, not an error row after compiles
         check_section(SimConfig(cup_sides=n), "sim")
